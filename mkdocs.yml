@@ -1,0 +1,56 @@
+site_name: pcreg
+site_description: Rigid point cloud registration with MT-PCR (Mamba + Transformer on Z-order serialized superpoints) and classical baselines.
+repo_name: pcreg
+strict: true
+theme:
+  name: material
+  font: false
+  features:
+    - navigation.sections
+    - content.code.copy
+nav:
+  - Home: index.md
+  - Architecture: architecture.md
+  - User guide:
+      - Serialization: guide/serialization.md
+      - Neighbour operations: guide/ops.md
+      - Geometry and solvers: guide/geometry-and-solvers.md
+      - Metrics: guide/metrics.md
+      - Data, I/O and validation: guide/data-and-io.md
+  - API reference:
+      - pcreg.serialization: api/serialization.md
+      - pcreg.ops: api/ops.md
+      - pcreg.geometry: api/geometry.md
+      - pcreg.solvers: api/solvers.md
+      - pcreg.metrics: api/metrics.md
+      - pcreg.data and pcreg.io: api/data-io.md
+      - pcreg.validation and pcreg.exceptions: api/validation.md
+  - Benchmarks: benchmarks.md
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.snippets:
+      base_path: ["docs"]
+      check_paths: true
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: ["."]
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: true
+            members_order: source
+            show_signature_annotations: true
+            separate_signature: true
+            filters: ["!^_"]
+            show_if_no_docstring: false
+            heading_level: 2

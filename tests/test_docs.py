@@ -1,0 +1,28 @@
+"""Every ```python block of the documentation runs as written (blocks of one page share a namespace)."""
+
+import re
+from pathlib import Path
+
+import pytest
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+README = DOCS.parent / "README.md"
+PAGES = sorted(DOCS.glob("*.md")) + sorted((DOCS / "guide").glob("*.md")) + [README]
+BLOCK = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(DOCS.parent)))
+def test_python_blocks_run(page, capsys):
+    blocks = BLOCK.findall(page.read_text())
+    namespace: dict = {"__name__": "__docs__"}
+    for i, code in enumerate(blocks):
+        try:
+            exec(compile(code, f"{page.name}[block {i}]", "exec"), namespace)
+        except Exception as exc:  # pragma: no cover - the message is the point
+            raise AssertionError(f"{page.name} block {i} failed: {exc!r}\n{code}") from exc
+
+
+def test_every_public_module_has_an_api_page():
+    api = " ".join(p.read_text() for p in (DOCS / "api").glob("*.md"))
+    for mod in ("serialization", "ops", "geometry", "solvers", "metrics", "data", "io", "validation", "exceptions"):
+        assert f"::: pcreg.{mod}" in api, f"pcreg.{mod} has no API reference page"
