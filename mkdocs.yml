@@ -2,6 +2,8 @@ site_name: pcreg
 site_description: Rigid point cloud registration with MT-PCR (Mamba + Transformer on Z-order serialized superpoints) and classical baselines.
 repo_name: pcreg
 strict: true
+exclude_docs: |
+  benchmarks/
 theme:
   name: material
   font: false

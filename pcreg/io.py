@@ -117,7 +117,7 @@ def read_ply(path: PathLike) -> dict[str, np.ndarray]:
     return {n: data[n].astype(data[n].dtype.newbyteorder("=")) for n in dtype.names}
 
 
-def read_points(path: PathLike, dtype=np.float64) -> np.ndarray:
+def read_points(path: PathLike, dtype: np.dtype | type = np.float64) -> np.ndarray:
     """Read the xyz coordinates of a point cloud file (.ply or .npy).
 
     Args:

@@ -93,7 +93,7 @@ def check_array(
     kind: str = "float",
     finite: bool = True,
     dtype: Any = None,
-):
+) -> Any:
     """Validate a generic array and return it (numpy, or the tensor unchanged).
 
     Args:
@@ -151,7 +151,7 @@ def check_points(
     min_points: int = 1,
     batched: bool | None = False,
     dtype: Any = np.float64,
-):
+) -> Any:
     """Validate a point array of shape (N, dims), or (B, N, dims) when ``batched``.
 
     Args:
@@ -197,7 +197,7 @@ def check_points(
     return points
 
 
-def check_features(features: Any, n: int, name: str = "features"):
+def check_features(features: Any, n: int, name: str = "features") -> Any:
     """Validate per-point features of shape (N, C) matching ``n`` points.
 
     Shape:
@@ -209,7 +209,7 @@ def check_features(features: Any, n: int, name: str = "features"):
     return features
 
 
-def check_grid(grid: Any, depth: int, name: str = "grid"):
+def check_grid(grid: Any, depth: int, name: str = "grid") -> np.ndarray:
     """Validate integer grid coordinates for a serializer of the given depth.
 
     Coordinates must be integers in ``[0, 2**depth)``.
@@ -264,7 +264,7 @@ def check_lengths(lengths: Any, total: int, name: str = "lengths", *, allow_zero
     return lengths
 
 
-def check_weights(weights: Any, n: int, name: str = "weights"):
+def check_weights(weights: Any, n: int, name: str = "weights") -> Any:
     """Validate non-negative finite weights, one per point.
 
     Shape:
@@ -301,7 +301,7 @@ def check_correspondences(corr: Any, n_source: int, n_target: int, name: str = "
     return corr
 
 
-def check_transform(T: Any, name: str = "T", *, batched: bool | None = False, atol: float = 1e-5):
+def check_transform(T: Any, name: str = "T", *, batched: bool | None = False, atol: float = 1e-5) -> Any:
     """Validate a rigid transform: (4, 4) [R t; 0 1] with R orthonormal and det(R) = +1.
 
     Args:

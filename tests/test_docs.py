@@ -26,3 +26,20 @@ def test_every_public_module_has_an_api_page():
     api = " ".join(p.read_text() for p in (DOCS / "api").glob("*.md"))
     for mod in ("serialization", "ops", "geometry", "solvers", "metrics", "data", "io", "validation", "exceptions"):
         assert f"::: pcreg.{mod}" in api, f"pcreg.{mod} has no API reference page"
+
+
+PUBLIC_MODULES = ("serialization", "ops", "geometry", "solvers", "metrics", "data", "io", "validation", "exceptions")
+
+
+@pytest.mark.parametrize("module", PUBLIC_MODULES)
+def test_every_public_name_is_documented(module):
+    """The API reference renders each name of __all__ from its docstring: none may be missing."""
+    griffe = pytest.importorskip("griffe")
+    import importlib
+
+    mod = importlib.import_module(f"pcreg.{module}")
+    tree = griffe.load(f"pcreg.{module}", search_paths=[str(DOCS.parent)])
+    for name in mod.__all__:
+        obj = tree[name]
+        target = obj.final_target if obj.is_alias else obj
+        assert target.docstring and target.docstring.value.strip(), f"pcreg.{module}.{name} has no docstring"

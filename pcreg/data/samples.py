@@ -10,11 +10,11 @@ from .pair import RegistrationPair
 
 __all__ = ["SAMPLES", "sample_path", "load_lidar_pair"]
 
-#: Names of the bundled samples and what they are.
 SAMPLES = {
     "lidar_pair": "two consecutive frames of a real spinning LiDAR (small_gicp 1.0.1 sample data, MIT), "
     "69,792 and 69,088 points in metres, with intensity and the ground-truth pose",
 }
+"""Names of the bundled samples and what they are."""
 
 
 def sample_path(sample: str, filename: str) -> Path:

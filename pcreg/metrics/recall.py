@@ -70,7 +70,6 @@ class RecallProtocol:
             )
 
 
-#: The benchmark protocols, keyed by name. Thresholds are in degrees (RRE) and metres (RTE, RMSE).
 PROTOCOLS: dict[str, RecallProtocol] = {
     "3dmatch": RecallProtocol(
         "3dmatch", rmse_threshold=0.2, per_scene=True, skip_consecutive=True,
@@ -94,9 +93,10 @@ PROTOCOLS: dict[str, RecallProtocol] = {
         "eth-2m-5deg", rre_threshold=5.0, rte_threshold=2.0, description="ETH: RTE < 2 m and RRE < 5 deg"
     ),
 }
+"""The benchmark protocols, keyed by name. Thresholds are in degrees (RRE) and metres (RTE, RMSE)."""
 
-#: Names that stand for several protocols reported together; functions return a dict keyed by member.
 PROTOCOL_GROUPS: dict[str, tuple[str, ...]] = {"eth": ("eth-0.3m-2deg", "eth-0.3m-5deg", "eth-2m-5deg")}
+"""Names that stand for several protocols reported together; functions return a dict keyed by member."""
 
 
 @dataclass(frozen=True)
