@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.pcreg-installed
 export NUMBA_THREADING_LAYER ?= omp
 
-.PHONY: demo test test-slow docs bench install clean
+.PHONY: demo test docs bench install clean
 
 $(STAMP): pyproject.toml constraints.txt
 	./scripts/ensure-system-deps.sh
@@ -21,9 +21,6 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
-
-test-slow: $(STAMP)
-	$(BIN)/python -m pytest -q -m slow
 
 docs: $(STAMP)
 	$(BIN)/python -m mkdocs build --strict --site-dir site

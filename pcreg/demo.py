@@ -35,6 +35,20 @@ def _locality_table(points: np.ndarray, grid_size: float) -> list[str]:
     return lines
 
 
+def _warm_up(source: np.ndarray, target: np.ndarray) -> None:
+    """Run every kernel once on a few points, so the timings below exclude numba's first compilation."""
+    from .ops import grid_subsample
+    from .serialization import serialize
+    from .solvers import icp
+
+    import warnings
+
+    serialize(grid_subsample(source, 0.5).points, order=["hilbert", "z", "z-trans", "xyz"], grid_size=0.5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # two iterations are not meant to converge
+        icp(source, target, np.eye(4), method="point_to_plane", max_correspondence_distance=1.0, max_iterations=2)
+
+
 def main(argv: list[str] | None = None) -> int:
     from .data import load_lidar_pair
     from .metrics import rotation_error, translation_error
@@ -44,6 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     voxel = 0.15
     pair = load_lidar_pair()
     print(f"pcreg demo: bundled LiDAR pair, {len(pair.source)} source and {len(pair.target)} target points")
+    t0 = time.perf_counter()
+    _warm_up(pair.source[:500], pair.target[:500])
+    print(f"  numba kernels ready in {time.perf_counter() - t0:.1f} s (compiled once, then cached on disk)")
     t0 = time.perf_counter()
     source = grid_subsample(pair.source, voxel).points
     target = grid_subsample(pair.target, voxel).points

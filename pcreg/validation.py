@@ -209,6 +209,18 @@ def check_features(features: Any, n: int, name: str = "features") -> Any:
     return features
 
 
+def _int_rows(x: Any, name: str, width: int, shape_txt: str) -> np.ndarray:
+    """Host int64 copy of an integer table of shape (rows, ``width``); the message names ``shape_txt``."""
+    from ._array import to_numpy
+
+    x, _ = to_numpy(x)
+    x = check_array(x, name, kind="int")
+    if x.ndim != 2 or x.shape[1] != width:
+        hint = f"; it looks transposed: pass {name}.T" if x.ndim == 2 and x.shape[0] == width else ""
+        raise ValueError(f"{name} must have shape {shape_txt}, got {tuple(x.shape)}{hint}")
+    return x
+
+
 def check_grid(grid: Any, depth: int, name: str = "grid") -> np.ndarray:
     """Validate integer grid coordinates for a serializer of the given depth.
 
@@ -220,13 +232,7 @@ def check_grid(grid: Any, depth: int, name: str = "grid") -> np.ndarray:
     Returns:
         contiguous int64 numpy array (tensors are converted: serializers compute on the host).
     """
-    from ._array import to_numpy
-
-    grid, _ = to_numpy(grid)
-    grid = check_array(grid, name, kind="int")
-    if grid.ndim != 2 or grid.shape[1] != 3:
-        hint = f"; it looks transposed: pass {name}.T" if grid.ndim == 2 and grid.shape[0] == 3 else ""
-        raise ValueError(f"{name} must have shape (N, 3), got {tuple(grid.shape)}{hint}")
+    grid = _int_rows(grid, name, 3, "(N, 3)")
     if grid.size:
         lo, hi = int(grid.min()), int(grid.max())
         if lo < 0:
@@ -284,13 +290,7 @@ def check_correspondences(corr: Any, n_source: int, n_target: int, name: str = "
     Shape:
         corr: (K, 2) integer.
     """
-    from ._array import to_numpy
-
-    corr, _ = to_numpy(corr)
-    corr = check_array(corr, name, kind="int")
-    if corr.ndim != 2 or corr.shape[1] != 2:
-        hint = f"; it looks transposed: pass {name}.T" if corr.ndim == 2 and corr.shape[0] == 2 else ""
-        raise ValueError(f"{name} must have shape (K, 2) (source index, target index), got {tuple(corr.shape)}{hint}")
+    corr = _int_rows(corr, name, 2, "(K, 2) (source index, target index)")
     if corr.size:
         for col, n, side in ((0, n_source, "source"), (1, n_target, "target")):
             c = corr[:, col]

@@ -1,4 +1,4 @@
-"""Private helpers shared by the metrics: input checks, batching, per-scene averaging, quaternions.
+"""Private helpers shared by the metrics: input checks, batching, per-scene averaging.
 
 Metrics are evaluation quantities: every input (numpy array, array-like or torch tensor on any device) is
 copied to the host as float64 and the result is a Python ``float`` for one pair or a float64 numpy array
@@ -173,47 +173,3 @@ def scene_mean(values: np.ndarray, scenes: list[Hashable] | None) -> float:
         groups.setdefault(s, []).append(i)
     return float(np.mean([values[idx].mean() for idx in groups.values()]))
 
-
-def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """Unit quaternions (w, x, y, z) of rotations (B, 3, 3), canonicalised to w >= 0.
-
-    Hamilton convention (``v' = q v q*``). When w == 0 (a half turn) the first non-zero of (x, y, z) is made
-    positive. Shepperd's method: the largest of (w, x, y, z) is computed from the diagonal first, so the
-    conversion is accurate for every angle.
-
-    Private helper: use ``pcreg.geometry.rotation_to_quaternion`` where available (same convention).
-    """
-    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
-    r00, r11, r22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
-    tr = r00 + r11 + r22
-    case = np.argmax(np.stack([tr, r00, r11, r22], axis=1), axis=1)
-    q = np.empty((R.shape[0], 4))
-    d21, d02, d10 = R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]
-    s01, s02, s12 = R[:, 0, 1] + R[:, 1, 0], R[:, 0, 2] + R[:, 2, 0], R[:, 1, 2] + R[:, 2, 1]
-    for k, big, rest in (
-        (0, 1.0 + tr, (d21, d02, d10)),  # w largest: x, y, z
-        (1, 1.0 + r00 - r11 - r22, (d21, s01, s02)),  # x largest: w, y, z
-        (2, 1.0 - r00 + r11 - r22, (d02, s01, s12)),  # y largest: w, x, z
-        (3, 1.0 - r00 - r11 + r22, (d10, s02, s12)),  # z largest: w, x, y
-    ):
-        m = case == k
-        if not m.any():
-            continue
-        s = 2.0 * np.sqrt(np.maximum(big[m], 0.0))  # 4 * |largest component|
-        others = [c[m] / s for c in rest]
-        big_c = s / 4.0
-        cols = [0, 1, 2, 3]
-        cols.remove(k)
-        q[m, k] = big_c
-        for c, v in zip(cols, others):
-            q[m, c] = v
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    # canonical sign: w > 0, or for w == 0 the first non-zero of x, y, z positive
-    lead = q[:, 0].copy()
-    zero_w = lead == 0.0
-    if zero_w.any():
-        xyz = q[zero_w, 1:]
-        first = np.argmax(xyz != 0.0, axis=1)
-        lead[zero_w] = xyz[np.arange(xyz.shape[0]), first]
-    q[lead < 0] *= -1.0
-    return q

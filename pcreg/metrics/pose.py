@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from ._checks import _finite_or_raise, _host_float, as_rotations, as_transforms, broadcast_batch, finish
-from ._checks import rotation_to_quaternion
+from ..geometry import _rotation_to_quaternion_impl
 from ..validation import check_points
 
 __all__ = ["rotation_error", "translation_error", "rmse", "rmse_3dmatch"]
@@ -207,7 +207,7 @@ def rmse_3dmatch(T_est: Any, T_gt: Any, info: Any) -> float | np.ndarray:
     Rg_t = Tg[:, :3, :3].transpose(0, 2, 1)
     dR = Rg_t @ Te[:, :3, :3]
     dt = np.einsum("bij,bj->bi", Rg_t, Te[:, :3, 3] - Tg[:, :3, 3])
-    q = rotation_to_quaternion(dR)
+    q = _rotation_to_quaternion_impl(dR)  # unchecked: T_est, T_gt passed RIGID_ATOL above
     e = np.concatenate([dt, q[:, 1:]], axis=1)
     quad = np.einsum("bi,bij,bj->b", e, S, e) / S[:, 0, 0]
     return finish(np.sqrt(np.maximum(quad, 0.0)), batched)

@@ -326,6 +326,32 @@ def _write_sorted(bd, bi, c, out_idx, out_d2, i):
         out_d2[i, a] = bd[by_dist[a]]
 
 
+@jit
+def _open_query_cell(qkeys, qc, cell, table, keys, voxel_offsets, start, rs, re, rd):
+    """Look up the neighbour cells of query cell ``qc`` into rs/re/rd: (cloud b, count nr, cell corner ox, oy, oz).
+
+    The corner is relative to the cloud's grid origin.
+    """
+    b = qkeys[qc, 0]
+    cx = qkeys[qc, 1]
+    cy = qkeys[qc, 2]
+    cz = qkeys[qc, 3]
+    nr = _cell_ranges(table, keys, voxel_offsets, start, b, cx, cy, cz, rs, re, rd)
+    return b, nr, cx * cell, cy * cell, cz * cell
+
+
+@jit
+def _query_in_cell(queries, i, origins, b, ox, oy, oz, cell):
+    """Query i and its distances to the low/high faces of its cell: (qx, qy, qz, lx, hx, ly, hy, lz, hz)."""
+    qx = queries[i, 0]
+    qy = queries[i, 1]
+    qz = queries[i, 2]
+    lx = (qx - origins[b, 0]) - ox
+    ly = (qy - origins[b, 1]) - oy
+    lz = (qz - origins[b, 2]) - oz
+    return qx, qy, qz, lx, cell - lx, ly, cell - ly, lz, cell - lz
+
+
 @pjit
 def radius_search(
     queries, qstart, qorder, qkeys, origins, cell, r2,
@@ -346,27 +372,12 @@ def radius_search(
         rs = np.empty(27, np.int64)
         re = np.empty(27, np.int64)
         rd = np.empty((27, 3), np.int64)
-        b = qkeys[qc, 0]
-        cx = qkeys[qc, 1]
-        cy = qkeys[qc, 2]
-        cz = qkeys[qc, 3]
-        nr = _cell_ranges(table, keys, voxel_offsets, start, b, cx, cy, cz, rs, re, rd)
+        b, nr, ox, oy, oz = _open_query_cell(qkeys, qc, cell, table, keys, voxel_offsets, start, rs, re, rd)
         if nr == 0:
             continue
-        ox = cx * cell
-        oy = cy * cell
-        oz = cz * cell
         for t in range(qstart[qc], qstart[qc + 1]):
             i = qorder[t]
-            qx = queries[i, 0]
-            qy = queries[i, 1]
-            qz = queries[i, 2]
-            lx = (qx - origins[b, 0]) - ox
-            ly = (qy - origins[b, 1]) - oy
-            lz = (qz - origins[b, 2]) - oz
-            hx = cell - lx
-            hy = cell - ly
-            hz = cell - lz
+            qx, qy, qz, lx, hx, ly, hy, lz, hz = _query_in_cell(queries, i, origins, b, ox, oy, oz, cell)
             c = _gather(qx, qy, qz, nr, rs, re, rd, lx, hx, ly, hy, lz, hz, r2, prune2, sorted_points, order,
                         bd, bi)
             if c > bd.shape[0]:  # a crowded neighbourhood: grow the buffers and gather again
@@ -383,39 +394,22 @@ def radius_count(queries, qstart, qorder, qkeys, origins, cell, r2, table, keys,
     mq = qstart.shape[0] - 1
     prune2 = r2 * (1.0 + 1e-5)
     counts = np.zeros(queries.shape[0], np.int64)
+    # _gather with empty buffers stores nothing (never writes them) and only counts
+    bd = np.empty(0)
+    bi = np.empty(0, np.int64)
+    order = np.empty(0, np.int64)
     for qc in prange(mq):
         rs = np.empty(27, np.int64)
         re = np.empty(27, np.int64)
         rd = np.empty((27, 3), np.int64)
-        b = qkeys[qc, 0]
-        cx = qkeys[qc, 1]
-        cy = qkeys[qc, 2]
-        cz = qkeys[qc, 3]
-        nr = _cell_ranges(table, keys, voxel_offsets, start, b, cx, cy, cz, rs, re, rd)
-        ox = cx * cell
-        oy = cy * cell
-        oz = cz * cell
+        b, nr, ox, oy, oz = _open_query_cell(qkeys, qc, cell, table, keys, voxel_offsets, start, rs, re, rd)
+        if nr == 0:
+            continue
         for t in range(qstart[qc], qstart[qc + 1]):
             i = qorder[t]
-            qx = queries[i, 0]
-            qy = queries[i, 1]
-            qz = queries[i, 2]
-            lx = (qx - origins[b, 0]) - ox
-            ly = (qy - origins[b, 1]) - oy
-            lz = (qz - origins[b, 2]) - oz
-            hx = cell - lx
-            hy = cell - ly
-            hz = cell - lz
-            c = 0
-            for a in range(nr):
-                if _cell_gap2(rd, a, lx, hx, ly, hy, lz, hz) > prune2:
-                    continue
-                for j in range(rs[a], re[a]):
-                    ex = sorted_points[j, 0] - qx
-                    ey = sorted_points[j, 1] - qy
-                    ez = sorted_points[j, 2] - qz
-                    c += ex * ex + ey * ey + ez * ez <= r2
-            counts[i] = c
+            qx, qy, qz, lx, hx, ly, hy, lz, hz = _query_in_cell(queries, i, origins, b, ox, oy, oz, cell)
+            counts[i] = _gather(qx, qy, qz, nr, rs, re, rd, lx, hx, ly, hy, lz, hz, r2, prune2, sorted_points, order,
+                                bd, bi)
     return counts
 
 

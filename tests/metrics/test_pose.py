@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from pcreg.metrics import rmse, rmse_3dmatch, rotation_error, translation_error
-from pcreg.metrics._checks import rotation_to_quaternion
+from pcreg.geometry import _rotation_to_quaternion_impl as rotation_to_quaternion  # the core rmse_3dmatch uses
 
 from ._helpers import make_T, rot_x, rot_z
 
@@ -151,7 +151,7 @@ def test_quaternion_helper_matches_scipy_canonical():
     ref = R.as_quat(canonical=True)[:, [3, 0, 1, 2]]
     np.testing.assert_allclose(q, ref, atol=1e-12)
     assert (q[:, 0] >= 0).all()
-    np.testing.assert_allclose(rotation_to_quaternion(np.diag([-1.0, 1.0, -1.0])), [[0, 0, 1, 0]], atol=0)
+    np.testing.assert_allclose(rotation_to_quaternion(np.diag([-1.0, 1.0, -1.0])[None]), [[0, 0, 1, 0]], atol=0)
 
 
 # ---------------------------------------------------------------- rmse_3dmatch

@@ -69,19 +69,24 @@ def _d2(q, s):
     return e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2]
 
 
-def radius_ref(queries, supports, radius, k, ql=None, sl=None):
-    """Brute force per query: supports of the same cloud with d <= radius, (d2, index) order."""
+def _per_query_d2(queries, supports, ql, sl):
+    """For each query in order: (offset of its cloud's supports, d2 to each of them)."""
     ql = np.array([len(queries)]) if ql is None else np.asarray(ql)
     sl = np.array([len(supports)]) if sl is None else np.asarray(sl)
     qo, so = offsets(ql), offsets(sl)
-    idx_lists, d2_lists = [], []
     for b in range(len(ql)):
         sup = supports[so[b] : so[b + 1]]
         for q in queries[qo[b] : qo[b + 1]]:
-            d2 = _d2(q, sup)
-            keep = np.flatnonzero(d2 <= radius * radius)
-            idx_lists.append(keep + so[b])
-            d2_lists.append(d2[keep])
+            yield so[b], _d2(q, sup)
+
+
+def radius_ref(queries, supports, radius, k, ql=None, sl=None):
+    """Brute force per query: supports of the same cloud with d <= radius, (d2, index) order."""
+    idx_lists, d2_lists = [], []
+    for start, d2 in _per_query_d2(queries, supports, ql, sl):
+        keep = np.flatnonzero(d2 <= radius * radius)
+        idx_lists.append(keep + start)
+        d2_lists.append(d2[keep])
     if k is None:
         k = max((len(i) for i in idx_lists), default=0)
     return sort_rows(idx_lists, d2_lists, k, len(supports))
@@ -89,16 +94,10 @@ def radius_ref(queries, supports, radius, k, ql=None, sl=None):
 
 def knn_ref(queries, supports, k, ql=None, sl=None):
     """Brute force k nearest by (d2, index) within each cloud."""
-    ql = np.array([len(queries)]) if ql is None else np.asarray(ql)
-    sl = np.array([len(supports)]) if sl is None else np.asarray(sl)
-    qo, so = offsets(ql), offsets(sl)
     idx_lists, d2_lists = [], []
-    for b in range(len(ql)):
-        sup = supports[so[b] : so[b + 1]]
-        for q in queries[qo[b] : qo[b + 1]]:
-            d2 = _d2(q, sup)
-            idx_lists.append(np.arange(len(sup)) + so[b])
-            d2_lists.append(d2)
+    for start, d2 in _per_query_d2(queries, supports, ql, sl):
+        idx_lists.append(np.arange(len(d2)) + start)
+        d2_lists.append(d2)
     return sort_rows(idx_lists, d2_lists, k, len(supports))
 
 
