@@ -67,14 +67,24 @@ def morton_encode_kernel(grid, ia, ib, ic, batch, shift, out):
 
 
 @pjit
-def morton_decode_kernel(codes, ia, ib, ic, mask, out):
-    """out[i, ia], out[i, ib], out[i, ic] = morton⁻¹(codes[i] & mask)."""
+def morton_decode_kernel(codes, ia, ib, ic, mask, out, batch_out):
+    """out[i, ia], out[i, ib], out[i, ic] = morton⁻¹(codes[i] & mask); batch_out[i] = codes[i] >> bits(mask).
+
+    ``batch_out`` of length 0 skips the batch split (fused here to save a pass over the codes).
+    """
     o = out.ravel()
-    for i in prange(codes.shape[0]):
+    n = codes.shape[0]
+    split = batch_out.shape[0] == n
+    shift = 0
+    while (mask >> shift) & 1:  # mask = 2**(3*depth) - 1
+        shift += 1
+    for i in prange(n):
         c = codes[i] & mask
         o[3 * i + ia] = _compact3(c >> 2)
         o[3 * i + ib] = _compact3(c >> 1)
         o[3 * i + ic] = _compact3(c)
+        if split:
+            batch_out[i] = codes[i] >> shift
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -193,16 +203,20 @@ def hilbert_encode_kernel(grid, ia, ib, ic, depth, table, batch, shift, out):
 
 
 @pjit
-def hilbert_decode_kernel(codes, ia, ib, ic, depth, table, mask, out):
-    """Inverse of :func:`hilbert_encode_kernel` on ``codes & mask``."""
+def hilbert_decode_kernel(codes, ia, ib, ic, depth, table, mask, out, batch_out):
+    """Inverse of :func:`hilbert_encode_kernel` on ``codes & mask``; batch split as in the Morton decoder."""
     steps = (depth + 2) // 3
     pad = 3 * (3 * steps - depth)
     o = out.ravel()
-    for i in prange(codes.shape[0]):
+    n = codes.shape[0]
+    split = batch_out.shape[0] == n
+    for i in prange(n):
         m = _run_fsm((codes[i] & mask) << pad, steps, table) >> pad
         o[3 * i + ia] = _compact3(m >> 2)
         o[3 * i + ib] = _compact3(m >> 1)
         o[3 * i + ic] = _compact3(m)
+        if split:
+            batch_out[i] = codes[i] >> (3 * depth)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -223,20 +237,18 @@ def axis_encode_kernel(grid, ia, ib, ic, depth, batch, shift, out):
 
 
 @pjit
-def axis_decode_kernel(codes, ia, ib, ic, depth, out):
+def axis_decode_kernel(codes, ia, ib, ic, depth, out, batch_out):
     m = (np.int64(1) << depth) - 1
     o = out.ravel()
-    for i in prange(codes.shape[0]):
+    n = codes.shape[0]
+    split = batch_out.shape[0] == n
+    for i in prange(n):
         c = codes[i]
         o[3 * i + ia] = (c >> (2 * depth)) & m
         o[3 * i + ib] = (c >> depth) & m
         o[3 * i + ic] = c & m
-
-
-@pjit
-def split_batch_kernel(codes, shift, out):
-    for i in prange(codes.shape[0]):
-        out[i] = codes[i] >> shift
+        if split:
+            batch_out[i] = c >> (3 * depth)
 
 
 # ---------------------------------------------------------------------------------------------------------

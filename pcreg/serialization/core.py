@@ -161,16 +161,17 @@ def _encode_np(grid: np.ndarray, order: str, depth: int, batch: np.ndarray, out:
     return out
 
 
-def _decode_np(codes: np.ndarray, order: str, depth: int) -> np.ndarray:
+def _decode_np(codes: np.ndarray, order: str, depth: int, batch_out: np.ndarray = _EMPTY) -> np.ndarray:
+    """Grid cells of ``codes``; also fills ``batch_out`` with the batch prefixes when it has length N."""
     curve, ia, ib, ic = _ORDER_SPEC[order]
     out = np.empty((codes.shape[0], 3), dtype=np.int64)
     mask = (1 << (3 * depth)) - 1
     if curve == "morton":
-        K.morton_decode_kernel(codes, ia, ib, ic, mask, out)
+        K.morton_decode_kernel(codes, ia, ib, ic, mask, out, batch_out)
     elif curve == "hilbert":
-        K.hilbert_decode_kernel(codes, ia, ib, ic, depth, K.hilbert_tables()[1], mask, out)
+        K.hilbert_decode_kernel(codes, ia, ib, ic, depth, K.hilbert_tables()[1], mask, out, batch_out)
     else:
-        K.axis_decode_kernel(codes, ia, ib, ic, depth, out)
+        K.axis_decode_kernel(codes, ia, ib, ic, depth, out, batch_out)
     return out
 
 
@@ -255,9 +256,8 @@ def decode(codes: Any, order: str = "z", depth: int = 16) -> Tuple[Array, Array]
     order = _check_order(order)
     depth = _check_depth(depth)
     codes, kind = _check_codes(codes)
-    grid = _decode_np(codes, order, depth)
     batch = np.empty(codes.shape[0], dtype=np.int64)
-    K.split_batch_kernel(codes, 3 * depth, batch)
+    grid = _decode_np(codes, order, depth, batch)
     return kind.wrap(grid), kind.wrap(batch)
 
 
