@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml constraints.txt
 	./scripts/ensure-system-deps.sh
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev,docs]'
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev,docs,las]'
 	touch $(STAMP)
 
 install: $(STAMP)
