@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.pcreg-installed
 export NUMBA_THREADING_LAYER ?= omp
 
-.PHONY: demo test docs bench install clean
+.PHONY: demo test docs bench gallery install clean
 
 $(STAMP): pyproject.toml constraints.txt
 	./scripts/ensure-system-deps.sh
@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml constraints.txt
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m pcreg.demo
+	$(BIN)/pcreg demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
@@ -26,8 +26,15 @@ docs: $(STAMP)
 	$(BIN)/python -m mkdocs build --strict --site-dir site
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench_serialization.py
-	$(BIN)/python benchmarks/bench_ops.py
+	for script in benchmarks/bench_*.py; do $(BIN)/python $$script || exit 1; done
+
+# Regenerate the pictures of docs/gallery.md from the demo and the examples.
+gallery: $(STAMP)
+	rm -rf build/gallery && mkdir -p build/gallery docs/gallery
+	$(BIN)/pcreg demo --png docs/gallery/demo.png
+	PCREG_EXAMPLES_OUT=build/gallery $(BIN)/python examples/register_two_files.py
+	PCREG_EXAMPLES_OUT=build/gallery $(BIN)/python examples/serialize_and_plot.py
+	cp build/gallery/*.png docs/gallery/
 
 clean:
 	rm -rf $(VENV) site build *.egg-info .pytest_cache

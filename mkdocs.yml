@@ -12,14 +12,20 @@ theme:
     - content.code.copy
 nav:
   - Home: index.md
+  - Quickstart: quickstart.md
   - Architecture: architecture.md
   - User guide:
+      - Registrators: guide/registration.md
+      - Datasets and pair generators: guide/datasets.md
       - Serialization: guide/serialization.md
       - Neighbour operations: guide/ops.md
       - Geometry and solvers: guide/geometry-and-solvers.md
       - Metrics: guide/metrics.md
       - Data, I/O and validation: guide/data-and-io.md
+      - Visualization: guide/visualization.md
   - API reference:
+      - pcreg.registration: api/registration.md
+      - pcreg.features: api/features.md
       - pcreg.serialization: api/serialization.md
       - pcreg.ops: api/ops.md
       - pcreg.geometry: api/geometry.md
@@ -27,7 +33,9 @@ nav:
       - pcreg.metrics: api/metrics.md
       - pcreg.data and pcreg.io: api/data-io.md
       - pcreg.validation and pcreg.exceptions: api/validation.md
+      - pcreg.viz and pcreg.cli: api/viz-cli.md
   - Benchmarks: benchmarks.md
+  - Gallery: gallery.md
 markdown_extensions:
   - admonition
   - tables

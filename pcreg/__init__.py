@@ -1,9 +1,9 @@
 """pcreg: rigid point cloud registration (MT-PCR and classical baselines) in scikit style.
 
-Subpackages are imported lazily, so ``import pcreg`` stays fast; ``pcreg.serialization`` and friends load
-on first use.
+Subpackages and the estimators are imported lazily, so ``import pcreg`` stays fast; ``pcreg.serialization``,
+``pcreg.FPFHRansacRegistrator`` and friends load on first use.
 
-Example:
+Examples:
     >>> import pcreg
     >>> pair = pcreg.data.load_lidar_pair()
     >>> pair.source.shape
@@ -16,26 +16,25 @@ import importlib
 
 from ._version import __version__
 
-__all__ = [
-    "__version__",
-    "data",
-    "exceptions",
-    "geometry",
-    "metrics",
-    "ops",
-    "serialization",
-    "solvers",
-    "validation",
-]
+_SUBMODULES = frozenset(
+    {"data", "exceptions", "features", "geometry", "io", "metrics", "ops", "registration", "serialization",
+     "solvers", "validation", "viz"}
+)
+# Estimators and their result, re-exported from pcreg.registration.
+_ESTIMATORS = frozenset(
+    {"BaseRegistrator", "FPFHRansacRegistrator", "ICPRegistrator", "RegistrationPipeline", "RegistrationResult", "load"}
+)
 
-_SUBMODULES = frozenset(__all__) - {"__version__"}
+__all__ = ["__version__", *sorted(_ESTIMATORS), *sorted(_SUBMODULES)]
 
 
 def __getattr__(name: str):
     if name in _SUBMODULES:
         return importlib.import_module(f"{__name__}.{name}")
+    if name in _ESTIMATORS:
+        return getattr(importlib.import_module(f"{__name__}.registration"), name)
     raise AttributeError(f"module 'pcreg' has no attribute {name!r}")
 
 
 def __dir__():
-    return sorted(set(globals()) | _SUBMODULES)
+    return sorted(set(globals()) | _SUBMODULES | _ESTIMATORS)

@@ -1,89 +1,74 @@
-"""The demo behind ``make demo``: real work on the bundled LiDAR pair with the foundation components.
+"""The demo behind ``make demo`` / ``pcreg demo``: a real global registration, with a picture.
 
-1. Voxelize both frames (``pcreg.ops.grid_subsample``).
-2. Serialize the source along several curves and print locality statistics: the mean distance between
-   consecutive points in curve order, against a random order.
-3. Register the pair with pcreg's own point-to-plane ICP from the identity, coarse then fine, and print
-   the rotation and translation errors against the ground truth.
+1. Load the bundled real LiDAR pair and move its source by a large seeded random motion (up to 180
+   degrees and 5 m), so that no local method could start from the identity.
+2. Register it with pcreg's classical pipeline: voxel downsampling, FPFH features, pcreg's numba RANSAC,
+   point-to-plane ICP (:class:`pcreg.registration.FPFHRansacRegistrator`).
+3. Print the rotation and translation errors against the ground truth after each stage, and the timings.
+4. Write a before/after PNG (:func:`pcreg.viz.render_registration`).
 
-Run it with ``python -m pcreg.demo``.
+Run it with ``python -m pcreg.demo [--png PATH]`` or ``pcreg demo``.
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
+import warnings
 
 import numpy as np
 
-
-def _locality_table(points: np.ndarray, grid_size: float) -> list[str]:
-    from .serialization import serialize
-
-    orders = ["hilbert", "z", "z-trans", "xyz"]
-    t0 = time.perf_counter()
-    s = serialize(points, order=orders, grid_size=grid_size)
-    elapsed = time.perf_counter() - t0
-    rng = np.random.default_rng(0)
-    perms = list(zip(s.orders, s.order)) + [("random", rng.permutation(len(points)))]
-    lines = [f"  serialized {len(points)} points along {len(orders)} curves in {elapsed * 1e3:.1f} ms "
-             f"(grid {grid_size} m, depth {s.depth})",
-             f"  {'order':10s} {'mean step (m)':>14s} {'median (m)':>11s} {'steps < 2 cells':>16s}"]
-    for name, perm in perms:
-        step = np.linalg.norm(np.diff(points[np.asarray(perm)], axis=0), axis=1)
-        lines.append(f"  {name:10s} {step.mean():14.3f} {np.median(step):11.3f} {np.mean(step < 2 * grid_size):16.1%}")
-    return lines
+VOXEL = 0.3
+SEED = 2026
 
 
-def _warm_up(source: np.ndarray, target: np.ndarray) -> None:
-    """Run every kernel once on a few points, so the timings below exclude numba's first compilation."""
-    from .ops import grid_subsample
-    from .serialization import serialize
-    from .solvers import icp
-
-    import warnings
-
-    serialize(grid_subsample(source, 0.5).points, order=["hilbert", "z", "z-trans", "xyz"], grid_size=0.5)
+def _warm_up(source: np.ndarray, target: np.ndarray, registrator) -> None:
+    """Run the pipeline once on a few points, so the timings exclude numba's first compilation."""
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # two iterations are not meant to converge
-        icp(source, target, np.eye(4), method="point_to_plane", max_correspondence_distance=1.0, max_iterations=2)
+        warnings.simplefilter("ignore")  # a 2000-point toy run is not meant to succeed
+        registrator.register(source[::40], target[::40])
 
 
 def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="pcreg demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--png", default="pcreg-demo.png", help="where to write the picture")
+    args = parser.parse_args(argv)
+
     from .data import load_lidar_pair
+    from .geometry import apply_transform, compose, invert_transform, random_transform
     from .metrics import rotation_error, translation_error
-    from .ops import grid_subsample
-    from .solvers import icp
+    from .registration.classical import FPFHRansacRegistrator
+    from .viz import render_registration
 
-    voxel = 0.15
     pair = load_lidar_pair()
-    print(f"pcreg demo: bundled LiDAR pair, {len(pair.source)} source and {len(pair.target)} target points")
+    motion = random_transform(np.random.default_rng(SEED), max_angle=180.0, max_translation=5.0)
+    source = apply_transform(pair.source, motion)
+    T_gt = compose(pair.T_target_source, invert_transform(motion))
+    print(f"pcreg demo: bundled real LiDAR pair, {len(source)} source and {len(pair.target)} target points;")
+    print(f"  the source is moved by a random motion of {rotation_error(motion, np.eye(4)):.1f} deg and "
+          f"{np.linalg.norm(motion[:3, 3]):.2f} m (seed {SEED})")
+
+    registrator = FPFHRansacRegistrator(voxel_size=VOXEL, random_state=0)
     t0 = time.perf_counter()
-    _warm_up(pair.source[:500], pair.target[:500])
+    _warm_up(source, pair.target, registrator)
     print(f"  numba kernels ready in {time.perf_counter() - t0:.1f} s (compiled once, then cached on disk)")
-    t0 = time.perf_counter()
-    source = grid_subsample(pair.source, voxel).points
-    target = grid_subsample(pair.target, voxel).points
-    print(f"  voxelized at {voxel} m: {len(source)} and {len(target)} points ({(time.perf_counter() - t0) * 1e3:.1f} ms)")
 
-    print("\nLocality of the source along space-filling curves (lower mean step = better locality):")
-    print("\n".join(_locality_table(source, grid_size=voxel)))
+    result = registrator.register(source, pair.target)
+    coarse = result.info.get("ransac_transformation", result.transformation)
+    print(f"\n{registrator!r}")
+    print(f"  {'stage':22s} {'RRE (deg)':>10s} {'RTE (m)':>9s}")
+    for label, T in (("initial (identity)", np.eye(4)), ("FPFH + RANSAC", coarse), ("+ ICP refinement", result.transformation)):
+        print(f"  {label:22s} {rotation_error(T, T_gt):10.3f} {translation_error(T, T_gt):9.3f}")
+    timings = ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in result.info["timings"].items())
+    print(f"  timings: {timings}")
+    print(f"  fitness {result.fitness:.3f}, inlier RMSE {result.inlier_rmse:.3f} m, converged={result.converged}")
 
-    print("\nPoint-to-plane ICP from the identity (1.0 m, then 3 voxels correspondence distance):")
-    T_gt = pair.T_target_source
-    estimates = [("initial (identity)", np.eye(4))]
-    t0 = time.perf_counter()
-    for stage, distance in (("coarse ICP", 1.0), ("fine ICP", 3 * voxel)):
-        result = icp(source, target, estimates[-1][1], method="point_to_plane",
-                     max_correspondence_distance=distance, max_iterations=60)
-        estimates.append((stage, result.transformation))
-        print(f"  {stage}: {result.num_iterations} iterations, fitness {result.fitness:.3f}, "
-              f"inlier RMSE {result.inlier_rmse:.3f} m, converged={result.converged}")
-    elapsed = time.perf_counter() - t0
-    for label, T in estimates:
-        print(f"  {label:20s} RRE {rotation_error(T, T_gt):7.3f} deg   RTE {translation_error(T, T_gt):7.3f} m")
-    print(f"  registration time {elapsed * 1e3:.0f} ms")
-    return 0
+    path = render_registration(source, pair.target, result.transformation, args.png,
+                               title="pcreg demo: FPFH + RANSAC + ICP on a real LiDAR pair")
+    print(f"\nwrote {path}")
+    ok = rotation_error(result.transformation, T_gt) < 1.0 and translation_error(result.transformation, T_gt) < 0.2
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

@@ -600,11 +600,14 @@ def quaternion_to_rotation(q: Any) -> np.ndarray | torch.Tensor:
 
 
 def rotation_angle(R: Any, degrees: bool = True) -> float | np.ndarray | torch.Tensor:
-    """Angle of rotation matrices (the geodesic distance to the identity), ``arccos((trace(R) - 1) / 2)``.
+    """Angle of rotation matrices (the geodesic distance to the identity).
 
-    The cosine is clipped to [-1, 1], so slightly non-orthonormal estimates give a finite angle. Accepts
-    (4, 4) transforms too (their rotation block is used). The relative rotation error of an estimate is
-    ``rotation_angle(R_gt.T @ R_est)``. For tensors the gradient is infinite at 0 and 180 degrees.
+    Computed as ``atan2(|w|, (trace(R) - 1) / 2)`` with ``w = (R32 - R23, R13 - R31, R21 - R12) / 2`` the
+    sine-scaled axis: equal to ``arccos((trace(R) - 1) / 2)`` for rotations, but accurate to machine
+    precision at every angle (the arccos form loses about 1e-6 degrees near 0), and finite for slightly
+    non-orthonormal estimates. Accepts (4, 4) transforms too (their rotation block is used). The relative
+    rotation error of an estimate is ``rotation_angle(R_gt.T @ R_est)``. For tensors the gradient is
+    undefined at exactly 0 degrees.
 
     Args:
         R: rotation matrix(ces) or transform(s) (orthonormality is not checked).
@@ -629,7 +632,11 @@ def rotation_angle(R: Any, degrees: bool = True) -> float | np.ndarray | torch.T
         R = _float_tensor(R)
     xp = _xp(R)
     tr = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
-    angle = xp.arccos(xp.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+    wx = R[..., 2, 1] - R[..., 1, 2]
+    wy = R[..., 0, 2] - R[..., 2, 0]
+    wz = R[..., 1, 0] - R[..., 0, 1]
+    sine = 0.5 * xp.sqrt(wx * wx + wy * wy + wz * wz)
+    angle = xp.arctan2(sine, (tr - 1.0) / 2.0)
     if degrees:
         angle = angle * (180.0 / np.pi)
     if xp is np and angle.ndim == 0:

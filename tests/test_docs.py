@@ -8,6 +8,8 @@ import pytest
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 README = DOCS.parent / "README.md"
 PAGES = sorted(DOCS.glob("*.md")) + sorted((DOCS / "guide").glob("*.md")) + [README]
+PUBLIC_MODULES = ("serialization", "ops", "geometry", "solvers", "metrics", "data", "io", "validation", "exceptions",
+                  "registration", "features", "viz", "cli")
 BLOCK = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
 
 
@@ -24,11 +26,10 @@ def test_python_blocks_run(page, capsys):
 
 def test_every_public_module_has_an_api_page():
     api = " ".join(p.read_text() for p in (DOCS / "api").glob("*.md"))
-    for mod in ("serialization", "ops", "geometry", "solvers", "metrics", "data", "io", "validation", "exceptions"):
+    for mod in PUBLIC_MODULES:
         assert f"::: pcreg.{mod}" in api, f"pcreg.{mod} has no API reference page"
 
 
-PUBLIC_MODULES = ("serialization", "ops", "geometry", "solvers", "metrics", "data", "io", "validation", "exceptions")
 
 
 @pytest.mark.parametrize("module", PUBLIC_MODULES)

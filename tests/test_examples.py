@@ -17,7 +17,10 @@ def test_example_runs(script, tmp_path):
     assert proc.returncode == 0, f"{script.name} failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
 
 
-def test_demo_runs():
-    proc = subprocess.run([sys.executable, "-m", "pcreg.demo"], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    assert "RRE" in proc.stdout and "mean step" in proc.stdout
+def test_demo_registers_the_pair_and_writes_its_picture(tmp_path):
+    png = tmp_path / "demo.png"
+    proc = subprocess.run([sys.executable, "-m", "pcreg", "demo", "--png", str(png)], capture_output=True, text=True,
+                          timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    assert "RRE" in proc.stdout and "+ ICP refinement" in proc.stdout
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

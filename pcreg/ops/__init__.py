@@ -1,5 +1,6 @@
-"""Point cloud operators for KPConv-style pipelines: grid subsampling, radius and k-nearest neighbours,
-normals, and neighbour-limit calibration. Numba kernels, numpy or torch in, the same kind out.
+"""Point cloud operators for KPConv-style pipelines: grid subsampling, radius and k-nearest neighbours (and
+:class:`KDTree`, a reusable index), normals, and neighbour-limit calibration. Numba kernels, numpy or torch
+in, the same kind out.
 
 Every function accepts a single cloud or a *packed batch* (clouds concatenated along the first axis
 with a ``lengths`` array of their sizes); neighbourhoods and voxels never mix clouds, and indices are
@@ -20,11 +21,12 @@ Example:
 from __future__ import annotations
 
 from .calibration import calibrate_neighbor_limits
-from .neighbors import Neighbors, knn, radius_neighbors
+from .neighbors import KDTree, Neighbors, knn, radius_neighbors
 from .normals import estimate_normals
 from .subsample import Subsampled, grid_subsample
 
 __all__ = [
+    "KDTree",
     "Neighbors",
     "Subsampled",
     "calibrate_neighbor_limits",

@@ -11,7 +11,10 @@ Building blocks:
   are handed out in first-occurrence order, which makes them independent of the table layout;
 - a uniform grid of cells (cell size = radius) whose points are counting-sorted by cell id, for radius
   search (27 cells per query);
-- a kd-tree (median splits, leaves of a few points, per-node bounding boxes) for k-nearest neighbours.
+- a kd-tree (median splits, leaves of a few points, per-node bounding boxes) for k-nearest neighbours,
+  searched with the node boxes (``kdtree_knn``) or, for ICP's matching (``kdtree_track_nearest``), with the
+  split gaps (nanoflann-style incremental cell distances) and a per-query certificate that skips the search
+  when a point moved too little to change its nearest neighbour.
 
 Neighbour lists are kept sorted by the pair ``(squared distance, index)``, a total order, so ties between
 equal distances go to the smaller index and the result is unique (hence deterministic).
@@ -430,13 +433,24 @@ def _insert(row_idx, row_d2, d2, idx):
 
 
 @jit
-def _nth_element(perm, lo, hi, nth, points, dim):
-    """Reorder perm[lo:hi + 1] so perm[nth] holds the nth smallest key points[perm, dim] (Hoare quickselect)."""
+def _swap_rows(perm, pts, i, j):
+    t = perm[i]
+    perm[i] = perm[j]
+    perm[j] = t
+    for d in range(3):
+        v = pts[i, d]
+        pts[i, d] = pts[j, d]
+        pts[j, d] = v
+
+
+@jit
+def _nth_element(perm, pts, lo, hi, nth, dim):
+    """Reorder rows lo..hi of ``pts`` (and ``perm`` alike) so row nth holds the nth smallest ``pts[:, dim]``
+    (Hoare quickselect, median-of-three pivot)."""
     while hi > lo:
-        a = points[perm[lo], dim]
-        b = points[perm[(lo + hi) // 2], dim]
-        c = points[perm[hi], dim]
-        # median of three as the pivot
+        a = pts[lo, dim]
+        b = pts[(lo + hi) // 2, dim]
+        c = pts[hi, dim]
         if a > b:
             a, b = b, a
         if b > c:
@@ -445,14 +459,12 @@ def _nth_element(perm, lo, hi, nth, points, dim):
         i = lo
         j = hi
         while i <= j:
-            while points[perm[i], dim] < pivot:
+            while pts[i, dim] < pivot:
                 i += 1
-            while points[perm[j], dim] > pivot:
+            while pts[j, dim] > pivot:
                 j -= 1
             if i <= j:
-                t = perm[i]
-                perm[i] = perm[j]
-                perm[j] = t
+                _swap_rows(perm, pts, i, j)
                 i += 1
                 j -= 1
         if nth <= j:
@@ -467,15 +479,18 @@ def _nth_element(perm, lo, hi, nth, points, dim):
 def kdtree_build(points, offsets, leaf_size):
     """One kd-tree per packed cloud (median split on the widest axis; per-node bounding boxes).
 
+    The points are reordered in place in a copy (rows move with ``perm``), so every pass reads memory in order.
+
     Returns:
         perm (N,) int64 original index of each tree-ordered point, tree_points (N, 3) float64,
-        node_range (M, 2) int64, node_child (M, 2) int64 (-1 for leaves), node_box (M, 6) float64
-        (min xyz, max xyz), roots (B,) int64 (-1 for an empty cloud), depth (max depth, int).
+        node_range (M, 2) int64, node_child (M, 2) int64 (-1 for leaves; right = left + 1), node_box (M, 6)
+        float64 (min xyz, max xyz), roots (B,) int64 (-1 for an empty cloud), depth (max depth, int).
     """
     n = points.shape[0]
     nb = offsets.shape[0] - 1
     cap = 4 * (n // leaf_size) + 2 * nb + 4
     perm = np.arange(n).astype(np.int64)
+    pts = points.copy()
     node_range = np.empty((cap, 2), np.int64)
     node_child = np.full((cap, 2), -1, np.int64)
     node_box = np.empty((cap, 6))
@@ -500,29 +515,45 @@ def kdtree_build(points, offsets, leaf_size):
             e = node_range[nd, 1]
             if depth_of[nd] > max_depth:
                 max_depth = depth_of[nd]
-            for d in range(3):
-                node_box[nd, d] = points[perm[s], d]
-                node_box[nd, 3 + d] = points[perm[s], d]
+            lx = hx = pts[s, 0]
+            ly = hy = pts[s, 1]
+            lz = hz = pts[s, 2]
             for j in range(s + 1, e):
-                for d in range(3):
-                    v = points[perm[j], d]
-                    if v < node_box[nd, d]:
-                        node_box[nd, d] = v
-                    elif v > node_box[nd, 3 + d]:
-                        node_box[nd, 3 + d] = v
+                v = pts[j, 0]
+                if v < lx:
+                    lx = v
+                elif v > hx:
+                    hx = v
+                v = pts[j, 1]
+                if v < ly:
+                    ly = v
+                elif v > hy:
+                    hy = v
+                v = pts[j, 2]
+                if v < lz:
+                    lz = v
+                elif v > hz:
+                    hz = v
+            node_box[nd, 0] = lx
+            node_box[nd, 1] = ly
+            node_box[nd, 2] = lz
+            node_box[nd, 3] = hx
+            node_box[nd, 4] = hy
+            node_box[nd, 5] = hz
             if e - s <= leaf_size:
                 continue
             dim = 0
-            ext = node_box[nd, 3] - node_box[nd, 0]
-            for d in range(1, 3):
-                w = node_box[nd, 3 + d] - node_box[nd, d]
-                if w > ext:
-                    ext = w
-                    dim = d
+            ext = hx - lx
+            if hy - ly > ext:
+                ext = hy - ly
+                dim = 1
+            if hz - lz > ext:
+                ext = hz - lz
+                dim = 2
             if ext <= 0.0:
                 continue  # all points coincide: keep them in one leaf
             mid = (s + e) // 2
-            _nth_element(perm, s, e - 1, mid, points, dim)
+            _nth_element(perm, pts, s, e - 1, mid, dim)
             left = nn
             right = nn + 1
             nn += 2
@@ -537,11 +568,7 @@ def kdtree_build(points, offsets, leaf_size):
             stack[top] = right
             stack[top + 1] = left
             top += 2
-    tree_points = np.empty((n, 3))
-    for j in range(n):
-        for d in range(3):
-            tree_points[j, d] = points[perm[j], d]
-    return perm, tree_points, node_range[:nn].copy(), node_child[:nn].copy(), node_box[:nn].copy(), roots, max_depth
+    return perm, pts, node_range[:nn].copy(), node_child[:nn].copy(), node_box[:nn].copy(), roots, max_depth
 
 
 @jit
@@ -798,3 +825,267 @@ def pca_normals(points, nbr_idx, shadow):
         out[i, 1] = y
         out[i, 2] = z
     return out
+
+
+@jit
+def kdtree_splits(node_child, node_box):
+    """Per inner node: split axis (-1 for leaves) and the gap ``(max of left child, min of right child)``
+    along it, from the boxes (the axis of largest extent, first on ties, as :func:`kdtree_build` chose)."""
+    m = node_child.shape[0]
+    dim = np.full(m, -1, np.int64)
+    cut = np.zeros((m, 2))
+    for nd in range(m):
+        left = node_child[nd, 0]
+        if left < 0:
+            continue
+        d = 0
+        ext = node_box[nd, 3] - node_box[nd, 0]
+        for a in range(1, 3):
+            w = node_box[nd, 3 + a] - node_box[nd, a]
+            if w > ext:
+                ext = w
+                d = a
+        dim[nd] = d
+        cut[nd, 0] = node_box[left, 3 + d]
+        cut[nd, 1] = node_box[node_child[nd, 1], d]
+    return dim, cut
+
+
+@jit
+def _gap2(v, lo, hi):
+    if v < lo:
+        t = lo - v
+        return t * t
+    if v > hi:
+        t = v - hi
+        return t * t
+    return 0.0
+
+
+@jit
+def _nearest_pair(qx, qy, qz, root, perm, tree_points, node_range, node_child, node_dim, node_cut, node_box,
+                  stack, stack_e, i1, b1, i2, b2):
+    """The two nearest tree points by (d2, index), improving the pair (i1, b1) <= (i2, b2) given.
+
+    The given pair holds real points with their exact squared distances, or the padding index with the squared
+    search bound; it only tightens the pruning (points already in it are skipped), so the answer is that of a
+    plain search within the bound. Descends to the nearer side of each split first. The far side's lower
+    bound raises one axis term of the cell gap (e0, e1, e2) to the squared distance to the split gap, summed in
+    the order of the point distances, so a bound never exceeds the computed distance of a point it covers:
+    nodes at exactly the second distance are visited and ties go to the smaller index.
+    """
+    e0 = _gap2(qx, node_box[root, 0], node_box[root, 3])
+    e1 = _gap2(qy, node_box[root, 1], node_box[root, 4])
+    e2 = _gap2(qz, node_box[root, 2], node_box[root, 5])
+    stack[0] = root
+    stack_e[0, 0] = e0
+    stack_e[0, 1] = e1
+    stack_e[0, 2] = e2
+    stack_e[0, 3] = e0 + e1 + e2
+    top = 1
+    while top > 0:
+        top -= 1
+        if stack_e[top, 3] > b2:
+            continue
+        nd = stack[top]
+        e0 = stack_e[top, 0]
+        e1 = stack_e[top, 1]
+        e2 = stack_e[top, 2]
+        while True:
+            left = node_child[nd, 0]
+            if left < 0:
+                for j in range(node_range[nd, 0], node_range[nd, 1]):
+                    ex = tree_points[j, 0] - qx
+                    ey = tree_points[j, 1] - qy
+                    ez = tree_points[j, 2] - qz
+                    d2 = ex * ex + ey * ey + ez * ez
+                    if d2 > b2:
+                        continue
+                    g = perm[j]
+                    if g == i1 or g == i2:
+                        continue
+                    if d2 < b1 or (d2 == b1 and g < i1):
+                        i2 = i1
+                        b2 = b1
+                        i1 = g
+                        b1 = d2
+                    elif d2 < b2 or g < i2:
+                        i2 = g
+                        b2 = d2
+                break
+            d = node_dim[nd]
+            v = qx if d == 0 else (qy if d == 1 else qz)
+            lo = node_cut[nd, 0]
+            hi = node_cut[nd, 1]
+            if v - lo < hi - v:  # nearer the left side
+                near = left
+                far = node_child[nd, 1]
+                t = hi - v
+            else:
+                near = node_child[nd, 1]
+                far = left
+                t = v - lo
+            f0 = e0
+            f1 = e1
+            f2 = e2
+            if t > 0.0:
+                c = t * t
+                if d == 0:
+                    f0 = max(c, e0)
+                elif d == 1:
+                    f1 = max(c, e1)
+                else:
+                    f2 = max(c, e2)
+            fs = f0 + f1 + f2
+            if fs <= b2:
+                stack[top] = far
+                stack_e[top, 0] = f0
+                stack_e[top, 1] = f1
+                stack_e[top, 2] = f2
+                stack_e[top, 3] = fs
+                top += 1
+            nd = near
+    return i1, b1, i2, b2
+
+
+# Relative slack of the ICP match certificate below: far above float64 rounding of the distances involved.
+_CERT_SLACK = 1e-9
+
+
+@jit
+def _dist2_to(supports, h, qx, qy, qz):
+    ex = supports[h, 0] - qx
+    ey = supports[h, 1] - qy
+    ez = supports[h, 2] - qz
+    return ex * ex + ey * ey + ez * ez
+
+
+@pjit
+def kdtree_track_nearest(points, rot, trans, supports, root, perm, tree_points, node_range, node_child, node_dim,
+                         node_cut, node_box, depth, bound2, reach2, moved, out_idx, out_dist, anchor, cand, gap):
+    """Nearest support of every point moved by ``x -> rot x + trans``, within ``sqrt(bound2)`` (inclusive).
+
+    Writes the moved points to ``moved``, and to ``out_idx``/``out_dist`` the nearest support by (distance,
+    index) and its Euclidean distance, or the shadow index Ns and inf when none lies within the bound. One
+    cloud (``root``, -1 when empty).
+
+    Made for iterative matching (ICP), where points move a little between calls. A search at position ``a``
+    finds the two nearest supports within ``sqrt(reach2)`` (>= the bound) and records ``a`` (``anchor``), them
+    (``cand`` (N, 2), padded with Ns) and the distance ``G`` of the second, or the reach when there is none
+    (``gap``): no support outside ``cand`` is closer to ``a`` than ``G``. At the next call at ``q``, no
+    non-candidate is closer than ``L = G - |q - a|`` (triangle inequality). So if the nearer candidate is
+    closer than ``L``, it is the answer; if ``L`` exceeds the bound and no candidate is within it, the answer
+    is the shadow; both without a search (with a relative slack against rounding). Otherwise ``q`` is searched,
+    the candidates' new distances bounding the search from the start, and becomes the new anchor. The answer
+    is always that of a full search; only the time changes. Start with ``gap`` filled with -1 (no record).
+    """
+    n = points.shape[0]
+    shadow = supports.shape[0]
+    bound = np.sqrt(bound2)
+    nchunks = (n + _QUERY_CHUNK - 1) // _QUERY_CHUNK
+    for c in prange(nchunks):
+        stack = np.empty(2 * depth + 8, np.int64)
+        stack_e = np.empty((2 * depth + 8, 4))
+        for i in range(c * _QUERY_CHUNK, min(n, (c + 1) * _QUERY_CHUNK)):
+            px = points[i, 0]
+            py = points[i, 1]
+            pz = points[i, 2]
+            qx = rot[0, 0] * px + rot[0, 1] * py + rot[0, 2] * pz + trans[0]
+            qy = rot[1, 0] * px + rot[1, 1] * py + rot[1, 2] * pz + trans[1]
+            qz = rot[2, 0] * px + rot[2, 1] * py + rot[2, 2] * pz + trans[2]
+            moved[i, 0] = qx
+            moved[i, 1] = qy
+            moved[i, 2] = qz
+            i1 = shadow
+            i2 = shadow
+            b1 = reach2
+            b2 = reach2
+            g = gap[i]
+            if g > 0.0:
+                # the candidates at their new distances, in (d2, index) order
+                h = cand[i, 0]
+                if h < shadow:
+                    d2 = _dist2_to(supports, h, qx, qy, qz)
+                    if d2 <= reach2:
+                        i1 = h
+                        b1 = d2
+                h = cand[i, 1]
+                if h < shadow:
+                    d2 = _dist2_to(supports, h, qx, qy, qz)
+                    if d2 < b1 or (d2 == b1 and h < i1):
+                        i2 = i1
+                        b2 = b1
+                        i1 = h
+                        b1 = d2
+                    elif d2 <= reach2:
+                        i2 = h
+                        b2 = d2
+                ax = anchor[i, 0] - qx
+                ay = anchor[i, 1] - qy
+                az = anchor[i, 2] - qz
+                lower = (g * (1.0 - _CERT_SLACK) - np.sqrt(ax * ax + ay * ay + az * az)) * (1.0 - _CERT_SLACK)
+                best = np.sqrt(b1)
+                if i1 < shadow and best * (1.0 + _CERT_SLACK) < lower:
+                    if b1 <= bound2:
+                        out_idx[i] = i1
+                        out_dist[i] = best
+                    else:
+                        out_idx[i] = shadow
+                        out_dist[i] = np.inf
+                    continue
+                if lower > bound * (1.0 + _CERT_SLACK) and b1 > bound2:
+                    out_idx[i] = shadow
+                    out_dist[i] = np.inf
+                    continue
+            if root >= 0:
+                i1, b1, i2, b2 = _nearest_pair(qx, qy, qz, root, perm, tree_points, node_range, node_child, node_dim,
+                                               node_cut, node_box, stack, stack_e, i1, b1, i2, b2)
+            if b1 <= bound2:
+                out_idx[i] = i1
+                out_dist[i] = np.sqrt(b1)
+            else:
+                out_idx[i] = shadow
+                out_dist[i] = np.inf
+            anchor[i, 0] = qx
+            anchor[i, 1] = qy
+            anchor[i, 2] = qz
+            cand[i, 0] = i1
+            cand[i, 1] = i2
+            # no support outside cand is closer than the second (or than the reach, when there is none)
+            gap[i] = np.sqrt(b2)
+
+
+@pjit
+def kdtree_radius_count(queries, qcloud, roots, tree_points, node_range, node_child, node_box, depth, r2, out):
+    """(Nq,) number of tree points of the query's cloud within ``sqrt(r2)`` (inclusive) of each query."""
+    nq = queries.shape[0]
+    nchunks = (nq + _QUERY_CHUNK - 1) // _QUERY_CHUNK
+    for c in prange(nchunks):
+        stack = np.empty(2 * depth + 8, np.int64)
+        for i in range(c * _QUERY_CHUNK, min(nq, (c + 1) * _QUERY_CHUNK)):
+            root = roots[qcloud[i]]
+            count = 0
+            if root >= 0:
+                qx = queries[i, 0]
+                qy = queries[i, 1]
+                qz = queries[i, 2]
+                stack[0] = root
+                top = 1
+                while top > 0:
+                    top -= 1
+                    nd = stack[top]
+                    if _box_dist2(node_box, nd, qx, qy, qz) > r2:
+                        continue
+                    left = node_child[nd, 0]
+                    if left < 0:
+                        for j in range(node_range[nd, 0], node_range[nd, 1]):
+                            ex = tree_points[j, 0] - qx
+                            ey = tree_points[j, 1] - qy
+                            ez = tree_points[j, 2] - qz
+                            if ex * ex + ey * ey + ez * ez <= r2:
+                                count += 1
+                        continue
+                    stack[top] = node_child[nd, 1]
+                    stack[top + 1] = left
+                    top += 2
+            out[i] = count

@@ -1,23 +1,27 @@
-"""Neighbour search: KPConv-style padded radius neighbourhoods and k-nearest neighbours (numba)."""
+"""Neighbour search: KPConv-style padded radius neighbourhoods, k-nearest neighbours and a reusable kd-tree."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, NamedTuple
 
 import numpy as np
 
+from .._array import to_numpy
 from ..validation import check_same_device, check_scalar
 from . import _kernels as K
 from ._prep import (
+    Prepared,
     check_grid_scale,
     cloud_ids,
     offsets_of,
     positive,
+    prepare_lengths,
     prepare_pair_lengths,
     prepare_points,
 )
 
-__all__ = ["Neighbors", "knn", "radius_neighbors"]
+__all__ = ["KDTree", "Neighbors", "knn", "radius_neighbors"]
 
 # Grid cells are a hair larger than the radius so that floating-point rounding of the cell coordinates
 # can never hide a neighbour at distance <= radius outside the 27 visited cells.
@@ -164,20 +168,281 @@ def radius_neighbors(
     return Neighbors(indices, q.wrap_float(np.sqrt(d2), np.result_type(q.dtype, s.dtype)))
 
 
+class _Tree(NamedTuple):
+    """The arrays of :func:`_kernels.kdtree_build` (one tree per packed cloud)."""
+
+    perm: np.ndarray
+    tree_points: np.ndarray
+    node_range: np.ndarray
+    node_child: np.ndarray
+    node_box: np.ndarray
+    roots: np.ndarray
+    depth: int
+
+
+def _build_tree(supports: np.ndarray, lengths: np.ndarray) -> _Tree:
+    return _Tree(*K.kdtree_build(supports, offsets_of(lengths), _LEAF_SIZE))
+
+
+def _search(t: _Tree, queries: np.ndarray, qcloud: np.ndarray, ns: int, k: int, bound2: float):
+    """(indices int64, squared distances float64) of the k nearest within sqrt(bound2); padding (ns, inf)."""
+    nq = queries.shape[0]
+    idx = np.full((nq, k), ns, dtype=np.int64)
+    d2 = np.full((nq, k), bound2)
+    K.kdtree_knn(queries, qcloud, t.roots, t.perm, t.tree_points, t.node_range, t.node_child, t.node_box, t.depth,
+                 idx, d2)
+    if bound2 != np.inf:
+        d2[idx == ns] = np.inf
+    return idx, d2
+
+
 def knn_arrays(
     queries: np.ndarray, supports: np.ndarray, k: int, query_lengths: np.ndarray, support_lengths: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """k nearest neighbours on validated float64 arrays: (indices int64, squared distances float64)."""
-    perm, tree_points, node_range, node_child, node_box, roots, depth = K.kdtree_build(
-        supports, offsets_of(support_lengths), _LEAF_SIZE
-    )
-    nq = queries.shape[0]
-    idx = np.full((nq, k), supports.shape[0], dtype=np.int64)
-    d2 = np.full((nq, k), np.inf)
-    K.kdtree_knn(
-        queries, cloud_ids(query_lengths), roots, perm, tree_points, node_range, node_child, node_box, depth, idx, d2
-    )
-    return idx, d2
+    return _search(_build_tree(supports, support_lengths), queries, cloud_ids(query_lengths), supports.shape[0], k,
+                   np.inf)
+
+
+class KDTree:
+    """Exact nearest-neighbour index over a point cloud or a packed batch, built once and queried many times.
+
+    One kd-tree per cloud (numba; median splits on the widest axis, leaves of 16 points, per-node bounding
+    boxes), built in the constructor from a float64 copy of the points, so later changes to the input do not
+    affect it. Queries follow :func:`knn` and :func:`radius_neighbors` exactly: rows sorted by distance,
+    ties broken by the smaller index (the answer is unique and independent of the number of numba threads),
+    padding index ``len(points)`` with distance ``inf``, indices global into the packed points, distances
+    Euclidean, computed in float64 and returned in the inputs' float dtype. :func:`knn` is this class built
+    and queried once.
+
+    Queries run in parallel (numba ``prange``) and may come from any thread; the index is read-only after
+    construction (no attribute can be set) and holds only numpy arrays, no reference to the input.
+
+    Args:
+        points: (N, 3) numpy array or torch tensor, the supports (any real dtype; validated: finite, not
+            empty).
+        lengths: (B,) sizes of packed clouds (summing to N, zeros allowed), or None for one cloud. A tree
+            built with ``lengths`` must be queried with ``query_lengths`` (one entry per cloud), and one built
+            without must be queried without.
+
+    Shape:
+        - points: (N, 3)
+        - lengths: (B,)
+
+    Raises:
+        ValueError: NaN/inf, empty or misshaped points, lengths not summing to N.
+        TypeError: non-numeric input.
+
+    Examples:
+        >>> import numpy as np
+        >>> from pcreg.ops import KDTree
+        >>> tree = KDTree(np.array([[0.0, 0, 0], [1.0, 0, 0], [3.0, 0, 0]]))
+        >>> tree
+        KDTree(num_points=3, num_clouds=1, dtype=float64)
+        >>> idx, dist = tree.knn(np.array([[0.9, 0, 0], [2.2, 0, 0]]), 2)
+        >>> idx, dist.round(3)
+        (array([[1, 0],
+               [2, 1]]), array([[0.1, 0.9],
+               [0.8, 1.2]]))
+
+        Neighbours beyond ``max_distance`` become padding (index 3, distance inf):
+
+        >>> tree.knn(np.array([[0.9, 0, 0]]), 2, max_distance=0.5).indices
+        array([[1, 3]])
+        >>> tree.radius_neighbors(np.array([[0.5, 0, 0]]), 0.5, 3)
+        array([[0, 1, 3]])
+    """
+
+    __slots__ = ("_tree", "_points", "_lengths", "_batched", "_dtype", "_device_probe", "_splits")
+
+    def __init__(self, points: Any, *, lengths: Any = None) -> None:
+        s = prepare_points(points, "points")
+        ls = prepare_lengths(lengths, s.points.shape[0], "lengths")
+        if np.may_share_memory(s.points, to_numpy(points)[0]):  # float64 input is not copied by the checks
+            s = dataclasses.replace(s, points=s.points.copy())
+        self._setup(s, ls, lengths is not None, points)
+
+    @classmethod
+    def _from_prepared(cls, s: Prepared, lengths: np.ndarray, batched: bool, source: Any = None) -> KDTree:
+        """A tree over already validated supports (no second validation pass)."""
+        self = object.__new__(cls)
+        self._setup(s, lengths, batched, source)
+        return self
+
+    def _setup(self, s: Prepared, lengths: np.ndarray, batched: bool, source: Any) -> None:
+        put = object.__setattr__
+        put(self, "_points", s.points)
+        put(self, "_lengths", lengths)
+        put(self, "_batched", batched)
+        put(self, "_dtype", s.dtype)
+        # a 0-element tensor on the input's device, so queries on another device are refused as knn does
+        put(self, "_device_probe", source.new_empty(0) if s.kind.torch and source is not None else None)
+        tree = _build_tree(s.points, lengths)
+        put(self, "_tree", tree)
+        put(self, "_splits", K.kdtree_splits(tree.node_child, tree.node_box))  # split axes and gaps
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError(f"KDTree is read-only; build a new one to index other points (tried to set {name!r})")
+
+    def __len__(self) -> int:
+        return self._points.shape[0]
+
+    @property
+    def num_clouds(self) -> int:
+        """Number of packed clouds (1 when built without ``lengths``)."""
+        return self._lengths.shape[0]
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """(B,) int64 sizes of the packed clouds (a copy)."""
+        return self._lengths.copy()
+
+    def __repr__(self) -> str:
+        return f"KDTree(num_points={len(self)}, num_clouds={self.num_clouds}, dtype={self._dtype})"
+
+    # ---------------------------------------------------------------- queries
+
+    def _prepare_queries(self, queries: Any, query_lengths: Any) -> tuple[Prepared, np.ndarray]:
+        check_same_device(queries=queries, supports=self._device_probe)
+        q = prepare_points(queries, "queries")
+        if self._batched != (query_lengths is not None):
+            raise ValueError(
+                f"this KDTree was built with lengths ({self.num_clouds} packed clouds); pass query_lengths=..., one "
+                "entry per cloud" if self._batched else
+                "query_lengths was given but this KDTree was built for one cloud (no lengths); drop query_lengths "
+                "or build the tree with lengths=..."
+            )
+        ql = prepare_lengths(query_lengths, q.points.shape[0], "query_lengths")
+        if ql.shape[0] != self.num_clouds:
+            raise ValueError(
+                f"query_lengths must describe the tree's {self.num_clouds} clouds, got {ql.shape[0]} entries; pass "
+                "one entry per cloud (0 for a cloud without queries)"
+            )
+        return q, ql
+
+    def _neighbors(self, q: Prepared, ql: np.ndarray, k: int, bound2: float) -> Neighbors:
+        idx, d2 = _search(self._tree, q.points, cloud_ids(ql), len(self), k, bound2)
+        return Neighbors(q.kind.wrap(idx), q.wrap_float(np.sqrt(d2), np.result_type(q.dtype, self._dtype)))
+
+    def knn(self, queries: Any, k: int, *, query_lengths: Any = None, max_distance: float | None = None) -> Neighbors:
+        """The ``k`` nearest indexed points of each query, nearest first (the semantics of :func:`knn`).
+
+        Args:
+            queries: (Nq, 3) numpy array or torch tensor (on the device of the indexed tensor, if any).
+            k: number of neighbours, >= 1 (may exceed the number of points).
+            query_lengths: (B,) sizes of packed query clouds, required exactly when the tree was built with
+                ``lengths``; a query of cloud b only sees cloud b.
+            max_distance: if given (>= 0), neighbours farther than this become padding (index
+                ``len(tree)``, distance ``inf``); inclusive, ``d <= max_distance`` is kept. It also prunes the
+                search, so small values are faster.
+
+        Returns:
+            ``Neighbors(indices, distances)``, (Nq, k) each: int64 global indices and Euclidean distances in
+                the inputs' float dtype, tensors on the queries' device for tensor queries.
+
+        Shape:
+            - queries: (Nq, 3)
+            - indices, distances: (Nq, k)
+
+        Raises:
+            ValueError: bad queries or lengths (as :func:`knn`), k < 1, negative max_distance, queries on
+                another device than the indexed tensor.
+            TypeError: non-numeric input, non-integer k.
+
+        Examples:
+            >>> import numpy as np
+            >>> from pcreg.ops import KDTree
+            >>> tree = KDTree(np.array([[0.0, 0, 0], [1.0, 0, 0], [5.0, 0, 0], [6.0, 0, 0]]), lengths=[2, 2])
+            >>> tree.knn(np.array([[0.8, 0, 0], [0.8, 0, 0]]), 1, query_lengths=[1, 1]).indices
+            array([[1],
+                   [2]])
+        """
+        q, ql = self._prepare_queries(queries, query_lengths)
+        k = check_scalar(k, "k", kind=int, min=1)
+        bound2 = np.inf
+        if max_distance is not None:
+            r = check_scalar(max_distance, "max_distance", min=0.0)
+            bound2 = r * r
+        return self._neighbors(q, ql, k, bound2)
+
+    def radius_neighbors(
+        self,
+        queries: Any,
+        radius: float,
+        max_neighbors: int | None,
+        *,
+        query_lengths: Any = None,
+        return_distances: bool = False,
+    ) -> Any:
+        """Indexed points within ``radius`` of each query, padded, nearest first (:func:`radius_neighbors`).
+
+        The same answer as :func:`radius_neighbors` (inclusive ``d <= radius``, K nearest kept, ties by
+        index, shadow padding ``len(tree)``), found by a radius-bounded tree search instead of a grid built
+        per call. For one-off KPConv neighbourhoods the free function is faster; this one reuses the index.
+
+        Args:
+            queries: (Nq, 3) numpy array or torch tensor.
+            radius: search radius, > 0.
+            max_neighbors: K, the number of columns (>= 1), or None for the largest neighbour count found.
+            query_lengths: (B,) packed query sizes, exactly when the tree was built with ``lengths``.
+            return_distances: also return the distances.
+
+        Returns:
+            ``indices`` (Nq, K) int64, or ``Neighbors(indices, distances)`` when ``return_distances``.
+
+        Shape:
+            - queries: (Nq, 3)
+            - indices, distances: (Nq, K)
+
+        Raises:
+            ValueError: bad queries or lengths, non-positive radius or max_neighbors, another device.
+            TypeError: non-numeric input or non-integer max_neighbors.
+
+        Examples:
+            >>> import numpy as np
+            >>> from pcreg.ops import KDTree
+            >>> tree = KDTree(np.array([[0.0, 0, 0], [1.0, 0, 0], [0.3, 0, 0]]))
+            >>> tree.radius_neighbors(np.array([[0.1, 0, 0], [5.0, 0, 0]]), 0.5, 3)
+            array([[0, 2, 3],
+                   [3, 3, 3]])
+        """
+        q, ql = self._prepare_queries(queries, query_lengths)
+        r = positive(radius, "radius")
+        k = check_scalar(max_neighbors, "max_neighbors", kind=int, min=1, allow_none=True)
+        if k is None:
+            k = int(self._radius_counts(q.points, ql, r).max(initial=0))
+        if k == 0:  # no neighbour anywhere: (Nq, 0), as radius_neighbors gives
+            idx = np.empty((q.points.shape[0], 0), dtype=np.int64)
+            d2 = np.empty((q.points.shape[0], 0))
+            out = Neighbors(q.kind.wrap(idx), q.wrap_float(d2, np.result_type(q.dtype, self._dtype)))
+        else:
+            out = self._neighbors(q, ql, k, r * r)
+        return out if return_distances else out.indices
+
+    def _radius_counts(self, queries: np.ndarray, query_lengths: np.ndarray, radius: float) -> np.ndarray:
+        t = self._tree
+        out = np.empty(queries.shape[0], dtype=np.int64)
+        K.kdtree_radius_count(queries, cloud_ids(query_lengths), t.roots, t.tree_points, t.node_range, t.node_child,
+                              t.node_box, t.depth, radius * radius, out)
+        return out
+
+    def _track_nearest(self, points: np.ndarray, T: np.ndarray, bound2: float, reach2: float, moved: np.ndarray,
+                       out_idx: np.ndarray, out_dist: np.ndarray, anchor: np.ndarray, cand: np.ndarray,
+                       gap: np.ndarray) -> None:
+        """Nearest indexed point of each of ``points`` moved by ``T``, within ``sqrt(bound2)``, for ICP.
+
+        One cloud, validated float64 arrays, no conversion: ``moved`` (N, 3), ``out_idx`` (N,) int64 and
+        ``out_dist`` (N,) are written; ``anchor`` (N, 3), ``cand`` (N, 2) int64 and ``gap`` (N,) are the
+        state kept between calls (``gap`` filled with -1 before the first). The answers equal
+        ``knn(moved, 1, max_distance=sqrt(bound2))``; see ``_kernels.kdtree_track_nearest`` for how the state
+        makes repeated calls on slowly moving points cheap. ``reach2`` >= ``bound2`` is how far searches look.
+        """
+        t = self._tree
+        dim, cut = self._splits
+        K.kdtree_track_nearest(points, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]),
+                               self._points, int(t.roots[0]), t.perm, t.tree_points, t.node_range, t.node_child,
+                               dim, cut, t.node_box, t.depth, bound2, reach2, moved, out_idx, out_dist, anchor,
+                               cand, gap)
 
 
 def knn(queries: Any, supports: Any, k: int, *, query_lengths: Any = None, support_lengths: Any = None) -> Neighbors:
@@ -186,7 +451,8 @@ def knn(queries: Any, supports: Any, k: int, *, query_lengths: Any = None, suppo
     Exact search with a kd-tree per support cloud (numba; queries in parallel, each row independent, so
     the result does not depend on the thread count). Rows are sorted by distance, ties broken by the
     smaller index (the answer is unique). When a cloud has fewer than ``k`` supports, rows are padded with
-    index ``len(supports)`` and distance ``inf``.
+    index ``len(supports)`` and distance ``inf``. The tree is built on every call; to query the same
+    supports repeatedly, build a :class:`KDTree` once.
 
     Args:
         queries: (Nq, 3) numpy array or torch tensor.
@@ -210,7 +476,7 @@ def knn(queries: Any, supports: Any, k: int, *, query_lengths: Any = None, suppo
             different numbers of clouds, tensors on different devices.
         TypeError: non-numeric input or non-integer k.
 
-    Example:
+    Examples:
         >>> import numpy as np
         >>> from pcreg.ops import knn
         >>> sup = np.array([[0.0, 0, 0], [1.0, 0, 0], [3.0, 0, 0]])
@@ -223,5 +489,4 @@ def knn(queries: Any, supports: Any, k: int, *, query_lengths: Any = None, suppo
     s = prepare_points(supports, "supports")
     k = check_scalar(k, "k", kind=int, min=1)
     ql, sl = prepare_pair_lengths(query_lengths, support_lengths, q.points.shape[0], s.points.shape[0])
-    idx, d2 = knn_arrays(q.points, s.points, k, ql, sl)
-    return Neighbors(q.kind.wrap(idx), q.wrap_float(np.sqrt(d2), np.result_type(q.dtype, s.dtype)))
+    return KDTree._from_prepared(s, sl, support_lengths is not None)._neighbors(q, ql, k, np.inf)

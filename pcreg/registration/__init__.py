@@ -4,13 +4,14 @@ See :class:`BaseRegistrator` for the contract every method follows.
 """
 
 from .base import BaseRegistrator, RegistrationResult, as_points, load
-from .classical import ICPRegistrator
+from .classical import FPFHRansacRegistrator, ICPRegistrator
 from .pipeline import RegistrationPipeline
 
 __all__ = [
     "BaseRegistrator",
     "RegistrationResult",
     "RegistrationPipeline",
+    "FPFHRansacRegistrator",
     "ICPRegistrator",
     "as_points",
     "load",

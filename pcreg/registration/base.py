@@ -430,11 +430,25 @@ def _describe(reg: BaseRegistrator) -> dict[str, Any]:
 
 
 def _build(description: Mapping[str, Any]) -> BaseRegistrator:
+    """Instantiate the Registrator a config describes.
+
+    Classes already imported (pcreg's own, or a user's subclass whose module the user imported) are
+    found in the registry; only modules of pcreg itself are imported on demand, never a module named by
+    the file alone.
+    """
     name = description.get("class")
-    if not isinstance(name, str) or not name.startswith("pcreg."):
-        raise ValueError(f"config.json names class {name!r}; only pcreg Registrators can be loaded")
+    if not isinstance(name, str):
+        raise ValueError(f"config.json must name a Registrator class, got {name!r}")
     if name not in BaseRegistrator._registry:
-        importlib.import_module(name.rsplit(".", 1)[0])  # a pcreg module: registers its classes
+        if not name.startswith("pcreg."):
+            raise ValueError(
+                f"config.json names class {name!r}, which is not a registered Registrator; only pcreg "
+                "Registrators and subclasses whose module is already imported can be loaded (import it first)"
+            )
+        try:
+            importlib.import_module(name.rsplit(".", 1)[0])  # a pcreg module: registers its classes
+        except ImportError:
+            pass
     cls = BaseRegistrator._registry.get(name)
     if cls is None:
         raise ValueError(f"config.json names class {name!r}, which is not a pcreg Registrator")

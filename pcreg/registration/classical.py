@@ -1,6 +1,8 @@
 """Classical Registrators on pcreg's own solvers.
 
 - :class:`ICPRegistrator`: local refinement (point-to-point or point-to-plane) from ``init``.
+- :class:`FPFHRansacRegistrator`: global registration from FPFH matches and RANSAC, with an optional ICP
+  refinement; pcreg's own solvers or Open3D's (``engine``), for comparison in one run.
 
 Every radius derives from one ``voxel_size`` (the scale of the data after voxel downsampling), with
 documented multipliers.
@@ -8,22 +10,39 @@ documented multipliers.
 
 from __future__ import annotations
 
+import logging
+import math
 import time
+import warnings
+from typing import Any
+
 import numpy as np
 
-from ..validation import check_option, check_scalar
+from ..exceptions import ConvergenceWarning
+from ..validation import check_option, check_random_state, check_scalar
 from .base import BaseRegistrator, RegistrationResult
 
-__all__ = ["ICPRegistrator"]
+__all__ = ["FPFHRansacRegistrator", "ICPRegistrator", "downsample"]
+
+logger = logging.getLogger(__name__)
 
 
 def downsample(points: np.ndarray, voxel_size: float | None) -> tuple[np.ndarray, np.ndarray]:
     """Voxel barycentres of ``points`` and, for each voxel, the index of its first input point.
 
-    With ``voxel_size=None`` the points are returned as they are, with the identity index map.
+    With ``voxel_size=None`` the points are returned as they are, with the identity index map. The
+    representatives let results on the downsampled clouds (correspondences) index the input clouds.
 
     Shape:
         points: (N, 3) -> (M, 3), representatives (M,) int64.
+
+    Examples:
+        >>> import numpy as np
+        >>> from pcreg.registration.classical import downsample
+        >>> pts = np.array([[0.1, 0.1, 0.1], [5.2, 0.0, 0.0], [0.3, 0.3, 0.3]])
+        >>> sub, first = downsample(pts, 1.0)
+        >>> sub.round(2).tolist(), first.tolist()
+        ([[0.2, 0.2, 0.2], [5.2, 0.0, 0.0]], [0, 1])
     """
     if voxel_size is None:
         return points, np.arange(len(points), dtype=np.int64)
@@ -51,6 +70,9 @@ class ICPRegistrator(BaseRegistrator):
         tolerance: stop when the relative change of the RMSE and of the pose falls below it.
         normals_k: neighbours for the target normals (point-to-plane).
         verbose: progress bar in ``predict_many`` when > 0.
+
+    Shape:
+        source: (N, 3), target: (M, 3) -> transformation (4, 4), correspondences (K, 2) into the inputs.
 
     Examples:
         >>> import numpy as np
@@ -115,3 +137,367 @@ class ICPRegistrator(BaseRegistrator):
         info = {"timings": {"downsample": t1 - t0, "icp": t2 - t1}, "num_iterations": res.num_iterations,
                 "num_source_points": len(src), "num_target_points": len(tgt)}
         return RegistrationResult(res.transformation, res.fitness, res.inlier_rmse, corr, res.converged, info)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# FPFH + RANSAC
+# ---------------------------------------------------------------------------------------------------------
+
+_ENGINES = ("pcreg", "open3d")
+_REFINERS = ("icp", None)
+_STAGES = ("downsample", "normals", "features", "matching", "ransac", "icp")
+_MIN_MUTUAL = 9  # fewest mutual matches before falling back to one-way ones (three 3-point samples)
+
+#: Multipliers of ``voxel_size`` giving the defaults of :class:`FPFHRansacRegistrator`.
+FPFH_RANSAC_DEFAULTS = {
+    "normal_radius": 2.0,
+    "feature_radius": 5.0,
+    "distance_threshold": 1.5,
+    "icp_distance": 1.0,
+}
+#: ``voxel_size=None``: the larger bounding-box diagonal of the two clouds divided by this.
+AUTO_VOXEL_DIVISOR = 100.0
+
+
+class _Recorder(warnings.catch_warnings):
+    """Catch the ConvergenceWarnings of a solver (their text is kept); let every other warning through."""
+
+    def __init__(self) -> None:
+        super().__init__(record=True)
+        self.messages: list[str] = []
+
+    def __enter__(self):
+        self._log = super().__enter__()
+        warnings.simplefilter("always")
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        super().__exit__(*exc)
+        for w in self._log:
+            if issubclass(w.category, ConvergenceWarning):
+                self.messages.append(str(w.message))
+            else:
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+
+
+class FPFHRansacRegistrator(BaseRegistrator):
+    """Global registration: FPFH descriptors, mutual matching, RANSAC, and an optional ICP refinement.
+
+    The classical coarse registration of Open3D's tutorials, on pcreg's solvers:
+
+    1. **downsample** both clouds on a voxel grid of edge ``voxel_size`` (barycentres);
+    2. **normals** from at most ``normal_max_nn`` neighbours within ``normal_radius`` (Open3D), oriented
+       away from each cloud's centroid so they rotate with the cloud;
+    3. **features**: FPFH (:func:`pcreg.features.compute_fpfh`, Open3D) within ``feature_radius``;
+    4. **matching**: nearest neighbours in feature space, mutual ones only with ``mutual``
+       (:func:`pcreg.features.mutual_matches`; fewer than 9 mutual matches fall back to one-way ones);
+    5. **ransac**: pcreg's numba RANSAC (:func:`pcreg.solvers.ransac`) on the matches, with the
+       edge-length and distance checkers, inliers within ``distance_threshold``, adaptive early stop at
+       ``confidence``, and a Kabsch refit on the inliers;
+    6. **icp** (``refine="icp"``): point-to-plane ICP (:func:`pcreg.solvers.icp`) on the downsampled
+       clouds, pairs within ``icp_distance``, the target normals of step 2.
+
+    Every radius derives from ``voxel_size`` (None: the larger bounding-box diagonal of the two clouds
+    divided by 100, chosen per pair and reported in ``info["voxel_size"]``):
+
+    | parameter | default | why |
+    |---|---|---|
+    | ``normal_radius`` | ``2 * voxel_size`` | a plane fit over a few dozen neighbours |
+    | ``feature_radius`` | ``5 * voxel_size`` | FPFH needs a wide support to be distinctive |
+    | ``distance_threshold`` | ``1.5 * voxel_size`` | independent samplings put true matches up to a voxel apart |
+    | ``icp_distance`` | ``1.0 * voxel_size`` | RANSAC leaves less than a voxel of error (0.7-1.0 measured best) |
+
+    ``engine="open3d"`` runs steps 4-6 with Open3D's own ``registration_ransac_based_on_feature_matching``
+    (its matching, with the same mutual filter, is inside that call: ``info["timings"]["matching"]`` is then
+    0) and ``registration_icp`` (point-to-plane), on the same downsampled clouds, normals, features and
+    thresholds, so the two can be compared in one run. Open3D has only a global random seed: with an int
+    (or Generator) ``random_state`` it is set by ``open3d.utility.random.seed`` before each RANSAC call;
+    Open3D's RANSAC is parallel, so its result may still vary with the number of threads.
+
+    RegistrationResult: ``transformation`` is ``T_target_source``; ``fitness`` and ``inlier_rmse`` are
+    measured on the downsampled clouds at ``icp_distance`` after ICP, else at ``distance_threshold``;
+    ``correspondences`` index the *input* clouds (each voxel is represented by its first input point): the
+    ICP pairs after refinement, else the RANSAC inlier matches (Open3D: its final nearest-neighbour pairs).
+    ``info`` holds ``timings`` (seconds per stage: downsample, normals, features, matching, ransac, icp;
+    0 for a stage not run), ``voxel_size``, ``engine``, ``num_source_points`` / ``num_target_points``
+    (after downsampling), ``num_matches`` and ``mutual_applied`` (pcreg), ``ransac_iterations``,
+    ``ransac_inliers``, ``ransac_transformation`` (before ICP), ``icp_iterations``, ``icp_converged`` and
+    ``icp_message`` (an ICP that stops on its iteration cap is not a failure of the registration).
+
+    When RANSAC finds no hypothesis with 3 inliers (or there are fewer than 3 matches), the result has
+    ``converged=False``, the transform is ``init`` (identity when None) and means nothing, and a
+    :class:`~pcreg.exceptions.ConvergenceWarning` says what to change. ``init``, when given, is applied to
+    the source first and composed into the answer; a global method does not need it.
+
+    With ``engine="pcreg"`` the result is deterministic for a given int ``random_state``, whatever the
+    number of threads (``None`` draws fresh entropy on each call).
+
+    Args:
+        voxel_size: voxel edge of the downsampling, in the clouds' units (> 0), or None (see above).
+        engine: ``"pcreg"`` (pcreg's RANSAC and ICP) or ``"open3d"`` (Open3D's).
+        normal_radius: normal neighbourhood radius; None for ``2 * voxel_size``.
+        normal_max_nn: most neighbours of a normal (>= 3).
+        feature_radius: FPFH neighbourhood radius; None for ``5 * voxel_size``.
+        feature_max_nn: most neighbours of a descriptor (>= 1).
+        mutual: keep mutual nearest neighbours in feature space only.
+        distance_threshold: RANSAC inlier distance; None for ``1.5 * voxel_size``.
+        max_iterations: RANSAC iteration cap (>= 1).
+        confidence: RANSAC early-stop confidence in (0, 1] (1: run all ``max_iterations``).
+        edge_length_ratio: edge-length checker similarity in (0, 1], or None to drop the checker.
+        refine: ``"icp"`` for the point-to-plane ICP refinement, or None for RANSAC alone.
+        icp_distance: ICP correspondence distance; None for ``1.0 * voxel_size``.
+        icp_max_iterations: ICP iteration cap (>= 1).
+        random_state: None, an int seed or a ``numpy.random.Generator``.
+        verbose: progress bar in ``predict_many`` when > 0.
+
+    Shape:
+        source: (N, 3), target: (M, 3) -> transformation (4, 4), correspondences (K, 2) into the inputs.
+
+    Examples:
+        >>> import numpy as np
+        >>> from pcreg.data import load_lidar_pair
+        >>> from pcreg.geometry import apply_transform, random_transform
+        >>> from pcreg.metrics import rotation_error
+        >>> from pcreg.registration.classical import FPFHRansacRegistrator
+        >>> pair = load_lidar_pair()
+        >>> T_moved = random_transform(rng=0)  # any rotation: FPFH + RANSAC is global
+        >>> reg = FPFHRansacRegistrator(voxel_size=1.0, random_state=0)
+        >>> result = reg.register(apply_transform(pair.source, T_moved), pair.target)
+        >>> gt = pair.T_target_source @ np.linalg.inv(T_moved)
+        >>> bool(result.converged), bool(rotation_error(result.transformation, gt) < 2.0)
+        (True, True)
+        >>> sorted(result.info["timings"])
+        ['downsample', 'features', 'icp', 'matching', 'normals', 'ransac', 'total']
+    """
+
+    def __init__(
+        self,
+        voxel_size: float | None = None,
+        *,
+        engine: str = "pcreg",
+        normal_radius: float | None = None,
+        normal_max_nn: int = 30,
+        feature_radius: float | None = None,
+        feature_max_nn: int = 100,
+        mutual: bool = True,
+        distance_threshold: float | None = None,
+        max_iterations: int = 100_000,
+        confidence: float = 0.999,
+        edge_length_ratio: float | None = 0.9,
+        refine: str | None = "icp",
+        icp_distance: float | None = None,
+        icp_max_iterations: int = 30,
+        random_state: Any = None,
+        verbose: int = 0,
+    ):
+        self.voxel_size = voxel_size
+        self.engine = engine
+        self.normal_radius = normal_radius
+        self.normal_max_nn = normal_max_nn
+        self.feature_radius = feature_radius
+        self.feature_max_nn = feature_max_nn
+        self.mutual = mutual
+        self.distance_threshold = distance_threshold
+        self.max_iterations = max_iterations
+        self.confidence = confidence
+        self.edge_length_ratio = edge_length_ratio
+        self.refine = refine
+        self.icp_distance = icp_distance
+        self.icp_max_iterations = icp_max_iterations
+        self.random_state = random_state
+        self.verbose = verbose
+
+    # -- parameters --------------------------------------------------------------------------------------
+
+    def _validate_params(self) -> None:
+        positive = {"min": 0.0, "include_min": False, "allow_none": True}
+        check_scalar(self.voxel_size, "voxel_size", **positive)
+        check_option(self.engine, "engine", _ENGINES)
+        for name in ("normal_radius", "feature_radius", "distance_threshold", "icp_distance"):
+            check_scalar(getattr(self, name), name, **positive)
+        check_scalar(self.normal_max_nn, "normal_max_nn", kind=int, min=3)
+        check_scalar(self.feature_max_nn, "feature_max_nn", kind=int, min=1)
+        if not isinstance(self.mutual, (bool, np.bool_)):
+            raise TypeError(f"mutual must be True or False, got {self.mutual!r}")
+        check_scalar(self.max_iterations, "max_iterations", kind=int, min=1)
+        check_scalar(self.confidence, "confidence", min=0.0, max=1.0, include_min=False)
+        check_scalar(self.edge_length_ratio, "edge_length_ratio", min=0.0, max=1.0, include_min=False,
+                     allow_none=True)
+        check_option(self.refine, "refine", _REFINERS)
+        check_scalar(self.icp_max_iterations, "icp_max_iterations", kind=int, min=1)
+        check_random_state(self.random_state)
+        check_scalar(self.verbose, "verbose", kind=int, min=0)
+
+    def _scale(self, name: str, voxel: float) -> float:
+        value = getattr(self, name)
+        return float(value) if value is not None else FPFH_RANSAC_DEFAULTS[name] * voxel
+
+    def _voxel(self, source: np.ndarray, target: np.ndarray) -> float:
+        if self.voxel_size is not None:
+            return float(self.voxel_size)
+        diag = max(float(np.linalg.norm(p.max(axis=0) - p.min(axis=0))) for p in (source, target))
+        if diag <= 0.0:
+            raise ValueError("voxel_size=None derives the voxel from the clouds' extent, but both are single "
+                             "points; pass voxel_size")
+        return diag / AUTO_VOXEL_DIVISOR
+
+    # -- registration ------------------------------------------------------------------------------------
+
+    def _register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None) -> RegistrationResult:
+        from ..features.fpfh import _fpfh, _radius_normals
+
+        timings = dict.fromkeys(_STAGES, 0.0)
+        if init is not None:
+            source = source @ init[:3, :3].T + init[:3, 3]
+        voxel = self._voxel(source, target)
+
+        t0 = time.perf_counter()
+        src, src_ids = downsample(source, voxel)
+        tgt, tgt_ids = downsample(target, voxel)
+        t1 = time.perf_counter()
+        timings["downsample"] = t1 - t0
+        for cloud, name in ((src, "source"), (tgt, "target")):
+            if len(cloud) < 3:
+                raise ValueError(
+                    f"{name} has only {len(cloud)} point(s) after voxel downsampling at voxel_size={voxel:g}; "
+                    "FPFH + RANSAC needs at least 3: lower voxel_size"
+                )
+        normal_radius = self._scale("normal_radius", voxel)
+        ns = _radius_normals(src, normal_radius, self.normal_max_nn)
+        nt = _radius_normals(tgt, normal_radius, self.normal_max_nn)
+        t2 = time.perf_counter()
+        timings["normals"] = t2 - t1
+        feature_radius = self._scale("feature_radius", voxel)
+        fs = _fpfh(src, ns, feature_radius, self.feature_max_nn)
+        ft = _fpfh(tgt, nt, feature_radius, self.feature_max_nn)
+        timings["features"] = time.perf_counter() - t2
+
+        info: dict[str, Any] = {"voxel_size": voxel, "engine": self.engine, "num_source_points": len(src),
+                                "num_target_points": len(tgt)}
+        run = self._run_pcreg if self.engine == "pcreg" else self._run_open3d
+        T, fitness, rmse, pairs, ok = run(src, tgt, ns, nt, fs, ft, voxel, timings, info)
+        info["timings"] = timings
+        logger.debug("%s: %s", type(self).__name__, {k: round(v, 4) for k, v in timings.items()})
+        if init is not None:
+            T = T @ init
+        if not ok:
+            return RegistrationResult(T, 0.0, math.inf, np.zeros((0, 2), dtype=np.int64), False, info)
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        corr = np.stack([src_ids[pairs[:, 0]], tgt_ids[pairs[:, 1]]], axis=1)
+        return RegistrationResult(T, fitness, rmse, corr, True, info)
+
+    def _fail(self, why: str, voxel: float) -> None:
+        warnings.warn(
+            f"{type(self).__name__} failed: {why}. The returned transform is init (identity when None) and "
+            f"means nothing (converged=False). At voxel_size={voxel:g}, try a larger voxel_size or "
+            "feature_radius (more distinctive features), mutual=False, a larger distance_threshold, or more "
+            "max_iterations; check that the clouds overlap.",
+            ConvergenceWarning,
+            stacklevel=5,
+        )
+
+    def _run_pcreg(self, src, tgt, ns, nt, fs, ft, voxel, timings, info):
+        from ..features.matching import _match
+        from ..solvers import icp, ransac
+
+        threshold = self._scale("distance_threshold", voxel)
+        t0 = time.perf_counter()
+        matches, mutual_applied = _match(fs, ft, bool(self.mutual), _MIN_MUTUAL)
+        timings["matching"] = time.perf_counter() - t0
+        info.update(num_matches=len(matches), mutual_applied=mutual_applied)
+        if len(matches) < 3:
+            self._fail(f"only {len(matches)} feature matches (3 needed)", voxel)
+            return np.eye(4), 0.0, math.inf, None, False
+        t1 = time.perf_counter()
+        with _Recorder():
+            res = ransac(src, tgt, matches, distance_threshold=threshold, max_iterations=self.max_iterations,
+                         confidence=self.confidence, edge_length_ratio=self.edge_length_ratio,
+                         random_state=check_random_state(self.random_state))
+        timings["ransac"] = time.perf_counter() - t1
+        info.update(ransac_iterations=res.num_iterations, ransac_inliers=res.num_inliers)
+        if not res.converged:
+            self._fail(f"RANSAC found no hypothesis with 3 inliers among {len(matches)} matches "
+                       f"in {res.num_iterations} iterations", voxel)
+            return np.eye(4), 0.0, math.inf, None, False
+        T = np.asarray(res.transformation)
+        info["ransac_transformation"] = T.copy()
+        if self.refine is None:
+            fitness, rmse, pairs = _evaluate(src, tgt, T, threshold)
+            return T, fitness, rmse, pairs, True
+        t2 = time.perf_counter()
+        with _Recorder() as rec:
+            out = icp(src, tgt, T, max_correspondence_distance=self._scale("icp_distance", voxel),
+                      method="point_to_plane", max_iterations=self.icp_max_iterations, target_normals=nt)
+        timings["icp"] = time.perf_counter() - t2
+        info.update(icp_iterations=out.num_iterations, icp_converged=out.converged,
+                    icp_message=" ".join(rec.messages))
+        return np.asarray(out.transformation), out.fitness, out.inlier_rmse, out.correspondences, True
+
+    def _open3d_seed(self) -> int | None:
+        if self.random_state is None:
+            return None
+        if isinstance(self.random_state, (int, np.integer)):
+            return int(self.random_state) % (2**31 - 1)
+        return int(check_random_state(self.random_state).integers(2**31 - 1))
+
+    def _run_open3d(self, src, tgt, ns, nt, fs, ft, voxel, timings, info):
+        import open3d as o3d
+
+        from ..features.fpfh import _o3d_cloud
+
+        reg = o3d.pipelines.registration
+        threshold = self._scale("distance_threshold", voxel)
+        seed = self._open3d_seed()
+        if seed is not None:
+            o3d.utility.random.seed(seed)
+        cs, ct = _o3d_cloud(src, ns), _o3d_cloud(tgt, nt)
+        features = []
+        for f in (fs, ft):
+            feat = reg.Feature()
+            feat.data = np.ascontiguousarray(f.T)
+            features.append(feat)
+        checkers = [reg.CorrespondenceCheckerBasedOnDistance(threshold)]
+        if self.edge_length_ratio is not None:
+            checkers.insert(0, reg.CorrespondenceCheckerBasedOnEdgeLength(float(self.edge_length_ratio)))
+        t0 = time.perf_counter()
+        res = reg.registration_ransac_based_on_feature_matching(
+            cs, ct, features[0], features[1], bool(self.mutual), threshold,
+            reg.TransformationEstimationPointToPoint(False), 3, checkers,
+            reg.RANSACConvergenceCriteria(int(self.max_iterations), float(self.confidence)),
+        )
+        timings["ransac"] = time.perf_counter() - t0
+        pairs = np.asarray(res.correspondence_set, dtype=np.int64).reshape(-1, 2)
+        info["ransac_inliers"] = len(pairs)
+        if len(pairs) < 3:
+            self._fail("Open3D's RANSAC found no hypothesis with 3 inliers", voxel)
+            return np.eye(4), 0.0, math.inf, None, False
+        T = np.array(res.transformation, dtype=np.float64)
+        info["ransac_transformation"] = T.copy()
+        if self.refine is None:
+            return T, float(res.fitness), _o3d_rmse(res), pairs, True
+        t1 = time.perf_counter()
+        out = reg.registration_icp(
+            cs, ct, self._scale("icp_distance", voxel), T, reg.TransformationEstimationPointToPlane(),
+            reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
+                                       max_iteration=int(self.icp_max_iterations)),
+        )
+        timings["icp"] = time.perf_counter() - t1
+        pairs = np.asarray(out.correspondence_set, dtype=np.int64).reshape(-1, 2)
+        return np.array(out.transformation, dtype=np.float64), float(out.fitness), _o3d_rmse(out), pairs, True
+
+
+def _o3d_rmse(result: Any) -> float:
+    """Open3D reports 0 RMSE when nothing matched; pcreg reports inf."""
+    return float(result.inlier_rmse) if len(result.correspondence_set) else math.inf
+
+
+def _evaluate(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, distance: float):
+    """Fitness, inlier RMSE and (source, target) nearest-neighbour pairs within ``distance`` under ``T``."""
+    from ..ops import knn
+
+    idx, dist = knn(src @ T[:3, :3].T + T[:3, 3], tgt, 1)
+    d = np.asarray(dist, dtype=np.float64)[:, 0]
+    rows = np.flatnonzero(d < distance)
+    rmse = float(np.sqrt(np.mean(d[rows] ** 2))) if rows.size else math.inf
+    pairs = np.stack([rows, np.asarray(idx)[rows, 0]], axis=1)
+    return rows.size / len(src), rmse, pairs

@@ -1,5 +1,7 @@
 """icp: convergence on surfaces and the real LiDAR pair, Open3D semantics, failure reporting, errors."""
 
+import warnings
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -116,6 +118,65 @@ def test_matches_open3d_point_to_point():
     assert ours.inlier_rmse == pytest.approx(ref.inlier_rmse, rel=0.02)
 
 
+def _reference_point_to_point(src, tgt, T, max_d, max_iterations, tolerance):
+    """The plain loop: a fresh knn and a Kabsch per iteration, the same stopping rule."""
+    from pcreg.ops import knn
+    from pcreg.solvers import kabsch
+
+    def match(T):
+        moved = apply_transform(src, T)
+        idx, dist = knn(moved, tgt, 1)
+        rows = np.flatnonzero(dist[:, 0] < max_d)
+        return moved, rows, idx[rows, 0], float(np.sqrt(np.mean(dist[rows, 0] ** 2)))
+
+    moved, rows, cols, rmse = match(T)
+    for it in range(1, max_iterations + 1):
+        delta = kabsch(moved[rows], tgt[cols])
+        T = delta @ T
+        prev_rmse, prev_count = rmse, rows.size
+        moved, rows, cols, rmse = match(T)
+        step = rotation_angle(delta) + np.linalg.norm(delta[:3, 3]) / max_d
+        if step < tolerance or (rows.size == prev_count and abs(prev_rmse - rmse) <= tolerance * prev_rmse):
+            break
+    return T, it, np.stack([rows, cols], 1), rmse
+
+
+@pytest.mark.parametrize("start", ["identity", "far"])
+def test_equals_the_plain_loop_on_the_lidar_pair(lidar_pair, start):
+    # the matching skips searches for points that moved little; the answers must be those of a fresh knn
+    from pcreg.ops import grid_subsample
+
+    src = grid_subsample(lidar_pair.source, 0.25).points
+    tgt = grid_subsample(lidar_pair.target, 0.25).points
+    init = np.eye(4) if start == "identity" else make_transform(axis_angle_to_rotation([0.0, 0.0, 0.1]), [1.5, 0, 0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        res = icp(src, tgt, init, max_correspondence_distance=1.25, max_iterations=40, tolerance=1e-9)
+    T, iterations, corr, rmse = _reference_point_to_point(src, tgt, init, 1.25, 40, 1e-9)
+    assert res.num_iterations == iterations > 10
+    np.testing.assert_allclose(res.transformation, T, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(res.correspondences, corr)
+    assert res.inlier_rmse == pytest.approx(rmse, rel=1e-9)
+
+
+@pytest.mark.parametrize("method", ["point_to_point", "point_to_plane"])
+def test_thread_count_does_not_change_the_result(lidar_pair, method):
+    import numba
+
+    from pcreg._numba import num_threads
+    from pcreg.ops import grid_subsample
+
+    src = grid_subsample(lidar_pair.source, 0.3).points
+    tgt = grid_subsample(lidar_pair.target, 0.3).points
+    out = []
+    for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+        with num_threads(threads):
+            out.append(icp(src, tgt, method=method, max_correspondence_distance=1.0))
+    np.testing.assert_array_equal(out[0].transformation, out[1].transformation)
+    np.testing.assert_array_equal(out[0].correspondences, out[1].correspondences)
+    assert out[0].num_iterations == out[1].num_iterations and out[0].inlier_rmse == out[1].inlier_rmse
+
+
 def test_planar_target_point_to_plane_stays_finite():
     # a plane leaves 3 of 6 degrees of freedom unconstrained: the step must not blow up along them
     rng = np.random.default_rng(0)
@@ -190,3 +251,25 @@ def test_bad_inputs(kwargs, exc, match):
     args.update(kwargs)
     with pytest.raises(exc, match=match):
         icp(**args)
+
+
+def test_two_cycle_counts_as_converged(lidar_pair):
+    """Correspondences flipping between two sets make the estimate alternate; ICP must stop, converged.
+
+    This start (a coarse ICP result on the LiDAR pair) alternated for ever before 2-cycles were detected.
+    """
+    import warnings
+
+    from pcreg.ops import grid_subsample
+    from pcreg.solvers import icp as run_icp
+
+    src = grid_subsample(grid_subsample(lidar_pair.source, 0.3).points, 0.6).points
+    tgt = grid_subsample(grid_subsample(lidar_pair.target, 0.3).points, 0.6).points
+    coarse = run_icp(src, tgt, np.eye(4), method="point_to_plane", max_correspondence_distance=1.5)
+    src = grid_subsample(grid_subsample(lidar_pair.source, 0.3).points, 0.3).points
+    tgt = grid_subsample(grid_subsample(lidar_pair.target, 0.3).points, 0.3).points
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = run_icp(src, tgt, coarse.transformation, method="point_to_plane", max_correspondence_distance=0.6,
+                      max_iterations=50)
+    assert res.converged and res.num_iterations < 50
