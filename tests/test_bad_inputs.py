@@ -8,13 +8,19 @@ import numpy as np
 import pytest
 import torch
 
-from pcreg import geometry, metrics, ops, serialization, solvers
+import tempfile
+from pathlib import Path
+
+from pcreg import data, features, geometry, io, metrics, ops, registration, serialization, solvers, viz
 
 RNG = np.random.default_rng(0)
 PTS = RNG.normal(size=(64, 3))
 T = geometry.random_transform(np.random.default_rng(1), max_angle=20, max_translation=0.5)
 TGT = geometry.apply_transform(PTS, T)
 CORR = np.stack([np.arange(64), np.arange(64)], axis=1)
+OUT = Path(tempfile.gettempdir()) / "pcreg-bad-inputs"  # nothing may be written there: errors come first
+ICP = registration.ICPRegistrator(voxel_size=0.2)
+FPFH = registration.FPFHRansacRegistrator(voxel_size=0.2)
 
 # (label, function of the bad array, name of the argument it lands in, fewest points accepted)
 CASES = [
@@ -38,6 +44,17 @@ CASES = [
     ("inlier_ratio.source", lambda x: metrics.inlier_ratio(x, TGT, T), "source_points", 1),
     ("inlier_ratio.target", lambda x: metrics.inlier_ratio(PTS, x, T), "target_points", 1),
     ("patch_inlier_ratio", lambda x: metrics.patch_inlier_ratio(x, TGT, T), "source", 1),
+    ("overlap_ratio", lambda x: data.overlap_ratio(x, TGT, T, 0.1), "source", 1),
+    ("compute_fpfh", lambda x: features.compute_fpfh(x, radius=0.5), "points", 1),
+    ("write_points", lambda x: io.write_points(OUT / "cloud.ply", x), "points", 1),
+    ("render_registration.source", lambda x: viz.render_registration(x, TGT, T, OUT / "a.png"), "source", 1),
+    ("render_registration.target", lambda x: viz.render_registration(PTS, x, T, OUT / "a.png"), "target", 1),
+    ("render_serialization", lambda x: viz.render_serialization(x, OUT / "b.png"), "points", 1),
+    ("ICPRegistrator.register.source", lambda x: ICP.register(x, TGT), "source", 1),
+    ("ICPRegistrator.register.target", lambda x: ICP.register(PTS, x), "target", 1),
+    ("FPFHRansacRegistrator.register.source", lambda x: FPFH.register(x, TGT), "source", 1),
+    ("FPFHRansacRegistrator.register.target", lambda x: FPFH.register(PTS, x), "target", 1),
+    ("RegistrationPair.source", lambda x: data.RegistrationPair(x, TGT), "source", 1),
 ]
 
 
@@ -63,6 +80,8 @@ def _bad_inputs():
 @pytest.mark.parametrize("label, fn, argname, _min", CASES, ids=[c[0] for c in CASES])
 @pytest.mark.parametrize("kind, bad, exc, pattern", _bad_inputs(), ids=[b[0] for b in _bad_inputs()])
 def test_bad_points_raise_clear_errors(label, fn, argname, _min, kind, bad, exc, pattern):
+    if kind == "not-an-array" and label.startswith(("ICPRegistrator", "FPFHRansacRegistrator")):
+        exc, pattern = FileNotFoundError, "does not exist"  # estimators read a str as a file path
     with pytest.raises(exc) as info:
         fn(bad)
     message = str(info.value)
@@ -70,6 +89,7 @@ def test_bad_points_raise_clear_errors(label, fn, argname, _min, kind, bad, exc,
     import re
 
     assert re.search(pattern, message, re.I), f"{label}: unexpected message for {kind}: {message}"
+    assert not OUT.exists() or not any(OUT.iterdir()), f"{label} wrote a file despite bad input"
 
 
 @pytest.mark.parametrize("label, fn, argname, min_points", [c for c in CASES if c[3] > 1], ids=[c[0] for c in CASES if c[3] > 1])

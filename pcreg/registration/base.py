@@ -118,7 +118,12 @@ def as_points(cloud: Any, name: str = "source", *, min_points: int = 1) -> np.nd
     if isinstance(cloud, (str, os.PathLike)):
         from ..io import read_points
 
-        cloud = read_points(cloud)
+        if not Path(cloud).is_file():
+            raise FileNotFoundError(f"{name} {str(cloud)!r} does not exist or is not a file")
+        try:
+            cloud = read_points(cloud)
+        except ValueError as exc:
+            raise ValueError(f"{name}: {exc}") from None
     elif type(cloud).__module__.startswith("open3d") and hasattr(cloud, "points"):
         cloud = np.asarray(cloud.points)
     else:
