@@ -269,3 +269,25 @@ def test_bad_inputs(fn, args, kwargs, error, match):
 def test_bad_parameters(call, error, match):
     with pytest.raises(error, match=match):
         call()
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 300), st.integers(1, 300), st.booleans())
+def test_random_data_against_ckdtree(seed, nq, ns, duplicates):
+    """Random clouds (optionally with duplicated points and far-away queries) against scipy's cKDTree."""
+    rng = np.random.default_rng(seed)
+    sup = rng.uniform(0, 1, size=(ns, 3))
+    if duplicates:
+        sup = np.concatenate([sup, sup[: ns // 2]])
+    qry = np.concatenate([rng.uniform(0, 1, size=(nq, 3)), [[5.0, 5.0, 5.0]]])  # the last one has no neighbour
+    tree = cKDTree(sup)
+    k = min(8, len(sup))
+    d_ref, _ = tree.query(qry, k=k)
+    idx, dist = knn(qry, sup, k)
+    np.testing.assert_allclose(dist, np.atleast_2d(d_ref.T).T.reshape(dist.shape), rtol=1e-12, atol=1e-12)
+    r = 0.2
+    padded = radius_neighbors(qry, sup, r, None)
+    ref = tree.query_ball_point(qry, r)
+    for row, expected in zip(padded, ref):
+        assert sorted(row[row < len(sup)].tolist()) == sorted(expected)
+    assert (padded[-1] == len(sup)).all()
