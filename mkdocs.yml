@@ -34,6 +34,12 @@ nav:
       - pcreg.data and pcreg.io: api/data-io.md
       - pcreg.validation and pcreg.exceptions: api/validation.md
       - pcreg.viz and pcreg.cli: api/viz-cli.md
+      - pcreg.nn.scan: api/nn-scan.md
+      - pcreg.nn.mamba: api/nn-mamba.md
+      - pcreg.nn.attention: api/nn-attention.md
+      - pcreg.nn.hybrid: api/nn-hybrid.md
+      - pcreg.nn.kpconv: api/nn-kpconv.md
+      - pcreg.nn.backbone: api/nn-backbone.md
   - Benchmarks: benchmarks.md
   - Gallery: gallery.md
 markdown_extensions:

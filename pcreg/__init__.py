@@ -17,7 +17,7 @@ import importlib
 from ._version import __version__
 
 _SUBMODULES = frozenset(
-    {"data", "exceptions", "features", "geometry", "io", "metrics", "ops", "registration", "serialization",
+    {"data", "exceptions", "features", "geometry", "io", "metrics", "nn", "ops", "registration", "serialization",
      "solvers", "validation", "viz"}
 )
 # Estimators and their result, re-exported from pcreg.registration.

@@ -1,0 +1,27 @@
+"""Torch layers of pcreg (importing this package imports torch).
+
+- :mod:`pcreg.nn.scan`: the selective scan (reference loop, fused numba kernels, mamba-ssm's CUDA kernel).
+- :mod:`pcreg.nn.mamba`: Mamba mixer, block and the serialized-superpoint encoder.
+- :mod:`pcreg.nn.attention`: multi-head, geometric (GeoTransformer), linear and CAST's sparse attentions.
+- :mod:`pcreg.nn.hybrid`: the coarse-matching blocks of MT-PCR and of its ablations.
+- :mod:`pcreg.nn.kpconv`, :mod:`pcreg.nn.backbone`: rigid KPConv, its blocks and the KPConv-FPN backbone.
+
+Every layer follows its input's device and dtype; shapes are in each docstring.
+"""
+
+import sys as _sys
+
+from . import attention, backbone, hybrid, kpconv, mamba, scan
+from .attention import *  # noqa: F401,F403
+from .backbone import *  # noqa: F401,F403
+from .hybrid import *  # noqa: F401,F403
+from .kpconv import *  # noqa: F401,F403
+from .mamba import *  # noqa: F401,F403
+from .scan import *  # noqa: F401,F403
+
+# ``from .kpconv import *`` rebinds the name ``kpconv`` to the function, so read the modules from sys.modules.
+__all__ = [
+    name
+    for _mod in ("scan", "mamba", "attention", "hybrid", "kpconv", "backbone")
+    for name in _sys.modules[f"{__name__}.{_mod}"].__all__
+]

@@ -1,0 +1,218 @@
+"""Rigid KPConv: kernel-point data, a plain-loop reference, gradients, invariances, bad inputs."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pcreg.nn.kpconv import KPConv, kernel_point_conv, load_kernel_points
+from pcreg.ops import radius_neighbors
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("make_kernel_points", ROOT / "scripts" / "make_kernel_points.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _cloud(n=60, seed=0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(n, 3, generator=g, dtype=dtype)
+
+
+def _reference(features, queries, supports, neighbors, kp, weights, sigma):
+    """Plain loops over queries, neighbours and kernel points."""
+    ns = supports.shape[0]
+    out = torch.zeros(queries.shape[0], weights.shape[2], dtype=features.dtype)
+    for q in range(queries.shape[0]):
+        count = 0
+        for j in neighbors[q].tolist():
+            if j == ns:
+                continue
+            count += 1
+            off = supports[j] - queries[q]
+            for k in range(kp.shape[0]):
+                h = max(0.0, 1.0 - float(torch.linalg.norm(off - kp[k])) / sigma)
+                out[q] += h * (features[j] @ weights[k])
+        out[q] /= max(count, 1)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- kernel points
+
+
+def test_kernel_points_shipped_match_script():
+    gen = _script().kernel_points()
+    shipped = load_kernel_points(15)
+    np.testing.assert_allclose(shipped, gen, atol=1e-9)
+    np.testing.assert_array_equal(_script().kernel_points(), gen)  # deterministic
+
+
+def test_kernel_points_well_spread():
+    kp = load_kernel_points(15)
+    assert kp.shape == (15, 3)
+    np.testing.assert_array_equal(kp[0], 0.0)
+    norms = np.linalg.norm(kp, axis=1)
+    assert norms.max() <= 1.0
+    d = np.linalg.norm(kp[:, None] - kp[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    assert d.min() > 0.55  # 14 Thomson points on a 2/3 shell: min chord ~0.58
+    # centred shell: the outer points balance out
+    assert np.linalg.norm(kp[1:].mean(0)) < 0.05
+
+
+def test_kernel_points_scaled_and_readonly_cache():
+    a = load_kernel_points(15, 2.0)
+    a[:] = 0  # a copy: the cache is not corrupted
+    np.testing.assert_allclose(load_kernel_points(15, 2.0), 2.0 * load_kernel_points(15))
+
+
+# ---------------------------------------------------------------------------------------------- values
+
+
+def test_matches_loop_reference():
+    pts = _cloud(30)
+    q = pts[:8]
+    nbrs = radius_neighbors(q, pts, 0.35, 10)
+    assert bool((nbrs == 30).any())  # some padding is exercised
+    kp = torch.from_numpy(load_kernel_points(15, 0.35))
+    g = torch.Generator().manual_seed(1)
+    f = torch.randn(30, 3, generator=g, dtype=torch.float64)
+    w = torch.randn(15, 3, 4, generator=g, dtype=torch.float64)
+    out = kernel_point_conv(f, q, pts, nbrs, kp, w, 0.25)
+    torch.testing.assert_close(out, _reference(f, q, pts, nbrs, kp, w, 0.25))
+
+
+def test_empty_neighbourhood_gives_zero():
+    pts = _cloud(10)
+    nbrs = torch.full((2, 4), 10, dtype=torch.long)
+    conv = KPConv(2, 3, radius=0.3, sigma=0.2).double()
+    out = conv(torch.randn(10, 2, dtype=torch.float64), pts[:2], pts, nbrs)
+    torch.testing.assert_close(out, torch.zeros(2, 3, dtype=torch.float64))
+
+
+def test_positive_count_mode_matches_valid_for_positive_features():
+    pts = _cloud(40)
+    nbrs = radius_neighbors(pts, pts, 0.3, 12)
+    kp = torch.from_numpy(load_kernel_points(15, 0.3))
+    w = torch.randn(15, 2, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    f = torch.rand(40, 2, dtype=torch.float64) + 0.1
+    a = kernel_point_conv(f, pts, pts, nbrs, kp, w, 0.2)
+    b = kernel_point_conv(f, pts, pts, nbrs, kp, w, 0.2, neighbor_count="positive")
+    torch.testing.assert_close(a, b)
+    c = kernel_point_conv(-f, pts, pts, nbrs, kp, w, 0.2, neighbor_count="positive")  # no positive neighbour: clamp to 1
+    assert torch.isfinite(c).all()
+
+
+def test_gradcheck_features_and_weights():
+    pts = _cloud(12, seed=3)
+    q = pts[:5]
+    nbrs = radius_neighbors(q, pts, 0.5, 6)
+    kp = torch.from_numpy(load_kernel_points(15, 0.5))
+    g = torch.Generator().manual_seed(4)
+    f = torch.randn(12, 2, generator=g, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(15, 2, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f, w: kernel_point_conv(f, q, pts, nbrs, kp, w, 0.4), (f, w))
+
+
+def test_gradient_wrt_points_is_finite_with_coincident_points():
+    pts = _cloud(12, seed=5).requires_grad_(True)
+    nbrs = radius_neighbors(pts.detach(), pts.detach(), 0.5, 6)  # each point is its own neighbour (d = 0)
+    conv = KPConv(2, 3, radius=0.5, sigma=0.4).double()
+    conv(torch.ones(12, 2, dtype=torch.float64), pts, pts, nbrs).sum().backward()
+    assert torch.isfinite(pts.grad).all()
+
+
+def test_permutation_invariance():
+    pts = _cloud(80, seed=6)
+    g = torch.Generator().manual_seed(7)
+    f = torch.randn(80, 3, generator=g, dtype=torch.float64)
+    conv = KPConv(3, 5, radius=0.3, sigma=0.2).double()
+    out = conv(f, pts, pts, radius_neighbors(pts, pts, 0.3, None))
+    perm = torch.randperm(80, generator=g)
+    pp = pts[perm]
+    out_p = conv(f[perm], pp, pp, radius_neighbors(pp, pp, 0.3, None))
+    torch.testing.assert_close(out_p, out[perm])
+
+
+def test_translation_invariance():
+    pts = _cloud(50, seed=8)
+    f = torch.randn(50, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(9))
+    nbrs = radius_neighbors(pts, pts, 0.3, 16)
+    conv = KPConv(2, 4, radius=0.3, sigma=0.2).double()
+    shift = torch.tensor([100.0, -250.0, 3.0], dtype=torch.float64)
+    torch.testing.assert_close(conv(f, pts + shift, pts + shift, nbrs), conv(f, pts, pts, nbrs))
+
+
+def test_module_dtypes_and_repr():
+    conv = KPConv(4, 8, radius=0.3, sigma=0.2, bias=True)
+    assert conv.weights.shape == (15, 4, 8) and conv.kernel_points.dtype == torch.float32
+    pts = _cloud(20, dtype=torch.float32)
+    out = conv(torch.rand(20, 4), pts, pts, radius_neighbors(pts, pts, 0.3, 8))
+    assert out.dtype == torch.float32 and out.shape == (20, 8)
+    assert "radius=0.3" in repr(conv)
+    assert math.isclose(float(conv.kernel_points.norm(dim=1).max()), 0.2, rel_tol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------- bad inputs
+
+
+def _args(**over):
+    pts = _cloud(10)
+    a = dict(features=torch.ones(10, 2, dtype=torch.float64), query_points=pts[:3], support_points=pts,
+             neighbors=torch.zeros(3, 4, dtype=torch.long), kernel_points=torch.from_numpy(load_kernel_points()),
+             weights=torch.ones(15, 2, 3, dtype=torch.float64), sigma=0.2)
+    a.update(over)
+    return a
+
+
+@pytest.mark.parametrize(
+    ("over", "exc", "match"),
+    [
+        (dict(features=torch.ones(9, 2, dtype=torch.float64)), ValueError, "features must have shape"),
+        (dict(query_points=torch.zeros(3, 2, dtype=torch.float64)), ValueError, "query_points must have shape"),
+        (dict(support_points=torch.zeros(3, 10, dtype=torch.float64)), ValueError, "looks transposed"),
+        (dict(neighbors=torch.zeros(3, 4)), TypeError, "int64"),
+        (dict(neighbors=torch.full((3, 4), 11)), ValueError, r"\[0, 10\]"),
+        (dict(neighbors=torch.full((3, 4), -1)), ValueError, r"\[0, 10\]"),
+        (dict(neighbors=torch.zeros(2, 4, dtype=torch.long)), ValueError, "neighbors must have shape"),
+        (dict(weights=torch.ones(15, 3, 3, dtype=torch.float64)), ValueError, "weights must have shape"),
+        (dict(sigma=0.0), ValueError, "sigma"),
+        (dict(sigma=float("nan")), ValueError, "sigma"),
+        (dict(features=np.ones((10, 2))), TypeError, "features must be a torch.Tensor"),
+        (dict(neighbor_count="nonzero"), ValueError, "neighbor_count"),
+    ],
+)
+def test_bad_inputs(over, exc, match):
+    a = _args(**over)
+    with pytest.raises(exc, match=match):
+        kernel_point_conv(**a)
+
+
+def test_bad_module_params():
+    with pytest.raises(ValueError, match="kernel_size must be one of"):
+        KPConv(2, 3, kernel_size=7, radius=0.3, sigma=0.2)
+    with pytest.raises(ValueError, match="radius"):
+        KPConv(2, 3, radius=-1.0, sigma=0.2)
+    with pytest.raises(ValueError, match="in_channels"):
+        KPConv(0, 3, radius=0.3, sigma=0.2)
+    with pytest.raises(TypeError, match="kernel_size must be an int"):
+        load_kernel_points(15.0)
+
+
+def test_script_check_mode(tmp_path, capsys):
+    mod = _script()
+    assert mod.main(["--check"]) == 0
+    out = tmp_path / "kp.txt"
+    assert mod.main(["--output", str(out)]) == 0
+    np.testing.assert_allclose(np.loadtxt(out), load_kernel_points(15), atol=1e-12)
+    out.write_text("0 0 0\n")
+    assert mod.main(["--check", "--output", str(out)]) == 1
