@@ -18,6 +18,7 @@ nav:
       - Registrators: guide/registration.md
       - Datasets and pair generators: guide/datasets.md
       - Serialization: guide/serialization.md
+      - Neural building blocks: guide/neural-blocks.md
       - Neighbour operations: guide/ops.md
       - Geometry and solvers: guide/geometry-and-solvers.md
       - Metrics: guide/metrics.md
@@ -40,6 +41,7 @@ nav:
       - pcreg.nn.hybrid: api/nn-hybrid.md
       - pcreg.nn.kpconv: api/nn-kpconv.md
       - pcreg.nn.backbone: api/nn-backbone.md
+      - pcreg.nn.flops: api/nn-flops.md
   - Benchmarks: benchmarks.md
   - Gallery: gallery.md
 markdown_extensions:

@@ -85,16 +85,19 @@ def worker(impl, L):
 
 def machine_rates():
     """Single-thread sgemm GFLOP/s and torch.exp ns per element."""
-    import time
-
     import torch
 
     torch.set_num_threads(1)
     a = torch.randn(1024, 1024)
     gemm = best_time(lambda: a @ a, repeats=5)
-    v = torch.randn(1 << 22)
-    t_exp = best_time(lambda: torch.exp(v), repeats=5)
-    del time
+    v = torch.randn(1 << 14)  # cache-resident: the compute rate of exp, not memory bandwidth
+    o = torch.empty_like(v)
+
+    def exps():
+        for _ in range(100):
+            torch.exp(v, out=o)
+
+    t_exp = best_time(exps, repeats=5) / 100
     return 2 * 1024**3 / gemm / 1e9, t_exp / v.numel() * 1e9
 
 
@@ -137,7 +140,9 @@ def main():
         f"{table}\n\n"
         f"Targets: numba >= 3x faster than the reference at every L; numba peak extra memory at L=8192 <= 200 MB.\n\n"
         f"Arithmetic floor: ~30 flops + 2 exp per element of B·D·L·N (kernels.md 2.3), with this machine's "
-        f"measured single-thread rates: sgemm {gflops:.0f} GFLOP/s and `torch.exp` {exp_ns:.2f} ns/element.\n"
+        f"measured single-thread rates: sgemm {gflops:.0f} GFLOP/s and `torch.exp` {exp_ns:.2f} ns/element (on a "
+        f"cache-resident tensor). The floor assumes fully vectorised exp and FMAs; numba's scalar libm exp is the "
+        f"main gap (kernels.md 2.3).\n"
     )
     write_report("scan", "Selective scan: numba vs reference", "python benchmarks/bench_scan.py", body)
 

@@ -6,11 +6,11 @@ Layout expected by every kernel (the wrapper in :mod:`pcreg.nn.scan` prepares it
 - ``A``: (D, N); ``Dv``, ``bias``: (D,) (zeros when absent: flags say which are used);
 - ``Bm``, ``Cm``: (B, G, L, N), i.e. grouped with the state index last so the inner loop is contiguous.
 
-All arithmetic runs in float64 locals, except exp(δA), which runs in A's dtype (expf for float32). The backward never divides by
-``abar``: the forward keeps the state at every ``chunk``-th step; the backward recomputes the states of a chunk into a small
-private buffer and runs the reverse adjoint sweep over it. Work is split into fixed partitions (rows in the
-forward; (b, group, sub-block) tasks with private dB/dC partials in the backward), so results do not depend
-on the number of threads.
+All arithmetic runs in float64 locals, except exp(δA), which runs in A's dtype (expf for float32). The
+backward never divides by ``abar``: the forward keeps the state at every ``chunk``-th step; the backward
+recomputes the states of a chunk into a small private buffer and runs the reverse adjoint sweep over it.
+Work is split into fixed partitions (rows in the forward; (b, group, sub-block) tasks with private dB/dC
+partials in the backward), so results do not depend on the number of threads.
 """
 
 from __future__ import annotations
@@ -25,11 +25,13 @@ __all__ = ["scan_forward", "scan_backward", "N_SUBBLOCKS", "CHUNK"]
 
 #: Number of channel sub-blocks per (batch, group) in the backward; fixed so sums do not depend on threads.
 N_SUBBLOCKS = 8
+#: LLVM fast-math flags: no nnan/ninf, so NaN and inf still propagate.
+_FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
 #: Checkpoint interval (time steps) of the backward recomputation.
 CHUNK = 512
 
 
-@pjit
+@pjit(fastmath=_FASTMATH)
 def scan_forward(u, delta, A, Bm, Cm, Dv, z, bias, use_z, softplus, chunk, out, last, ckpt):
     """Fill ``out`` (B, D, L), ``last`` (B, D, N) and the states at the start of every chunk ``ckpt``
     (B, D, n_chunks, N), in place."""
@@ -42,7 +44,11 @@ def scan_forward(u, delta, A, Bm, Cm, Dv, z, bias, use_z, softplus, chunk, out, 
         d = row - b * nd
         g = d // dpg
         h = np.zeros(nn_, dtype=np.float64)
-        dtv = np.empty(1, dtype=A.dtype)  # exp runs in A's precision (expf for float32)
+        # unused, but without this float64 copy of A's row numba/LLVM emitted a 4x slower loop (measured)
+        a_row = np.empty(nn_, dtype=np.float64)
+        for n in range(nn_):
+            a_row[n] = A[d, n]
+        dtv = np.empty(1, dtype=A.dtype)  # exp(δA) runs in A's precision (expf for float32)
         beta = np.float64(bias[d])
         skip = np.float64(Dv[d])
         for t in range(nl):
@@ -70,7 +76,7 @@ def scan_forward(u, delta, A, Bm, Cm, Dv, z, bias, use_z, softplus, chunk, out, 
             last[b, d, n] = h[n]
 
 
-@pjit
+@pjit(fastmath=_FASTMATH)
 def scan_backward(
     dout, dlast, ckpt, u, delta, A, Bm, Cm, Dv, z, bias, use_z, softplus, chunk, nsub,
     du_out, ddelta_out, dz_out, dA_rows, dD_rows, dbias_rows, dB_part, dC_part,
@@ -99,6 +105,7 @@ def scan_backward(
         abuf = np.empty((chunk, nn_), dtype=np.float64)
         dtbuf = np.empty(chunk, dtype=np.float64)
         sgbuf = np.empty(chunk, dtype=np.float64)
+        ybuf = np.empty(chunk, dtype=np.float64)
         gadj = np.empty(nn_, dtype=np.float64)
         dA_acc = np.empty(nn_, dtype=np.float64)
         a_row = np.empty(nn_, dtype=np.float64)
@@ -138,19 +145,21 @@ def scan_backward(
                     du = dt * np.float64(u[b, d, t])
                     dtv[0] = dt
                     dtc = dtv[0]
+                    y = 0.0
                     for n in range(nn_):
                         a = math.exp(dtc * A[d, n])
                         abuf[k, n] = a
-                        hbuf[k + 1, n] = a * hbuf[k, n] + du * Bm[b, g, t, n]
+                        hn = a * hbuf[k, n] + du * Bm[b, g, t, n]
+                        hbuf[k + 1, n] = hn
+                        y += Cm[b, g, t, n] * hn
+                    ybuf[k] = y
                 for t in range(t1 - 1, t0 - 1, -1):
                     k = t - t0
                     dt = dtbuf[k]
                     ut = np.float64(u[b, d, t])
                     go = np.float64(dout[b, d, t])
                     if use_z:
-                        y = skip * ut
-                        for n in range(nn_):
-                            y += Cm[b, g, t, n] * hbuf[k + 1, n]
+                        y = ybuf[k] + skip * ut
                         zt = np.float64(z[b, d, t])
                         sz = 1.0 / (1.0 + math.exp(-zt)) if zt >= 0.0 else math.exp(zt) / (1.0 + math.exp(zt))
                         dz_out[b, d, t] = go * y * sz * (1.0 + zt * (1.0 - sz))

@@ -134,7 +134,7 @@ def selective_scan_ref(
     delta_bias: Optional[Tensor] = None,
     delta_softplus: bool = False,
     return_last_state: bool = False,
-):
+) -> Tensor | tuple[Tensor, Tensor]:
     """Reference selective scan: a plain torch loop over time, differentiable by autograd.
 
     Computes, per batch b, channel d and state n (``δ = softplus(delta + delta_bias)`` when
@@ -197,13 +197,11 @@ def _np(x: Tensor) -> np.ndarray:
 
 def _kernel_inputs(u, delta, A, B, C, D, z, delta_bias):
     nd = u.shape[1]
-    ns = A.shape[1]
     Dv = np.zeros(nd, dtype=np.float64) if D is None else _np(D)
     bias = np.zeros(nd, dtype=np.float64) if delta_bias is None else _np(delta_bias)
     zz = np.zeros((1, 1, 1), dtype=np.float64) if z is None else _np(z)
     Bt = np.ascontiguousarray(B.detach().transpose(-1, -2).numpy())  # (b, g, l, n)
     Ct = np.ascontiguousarray(C.detach().transpose(-1, -2).numpy())
-    del ns
     return _np(u), _np(delta), _np(A), Bt, Ct, Dv, zz, bias
 
 
@@ -399,7 +397,7 @@ def selective_scan(
     delta_softplus: bool = False,
     return_last_state: bool = False,
     backend: str = "auto",
-):
+) -> Tensor | tuple[Tensor, Tensor]:
     """Selective scan (Mamba's S6) with the mamba-ssm ``selective_scan_fn`` contract.
 
     Per batch b, channel d and state n, with ``δ = softplus(delta + delta_bias)`` when ``delta_softplus``
