@@ -259,6 +259,11 @@ def invert_transform(T: Any) -> np.ndarray | torch.Tensor:
     T = check_transform(T, "T", batched=None)
     if is_tensor(T):
         T = _float_tensor(T)
+    return _invert_impl(T)
+
+
+def _invert_impl(T):
+    """Closed-form inverse ``[R^T, -R^T t]`` of rigid (..., 4, 4) transforms, without validation."""
     R = T[..., :3, :3]
     t = T[..., :3, 3]
     Rt = R.swapaxes(-1, -2)

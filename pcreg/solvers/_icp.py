@@ -12,6 +12,7 @@ import numpy as np
 from .._array import ArrayKind, is_tensor, to_numpy
 from .._numba import jit
 from ..exceptions import ConvergenceWarning
+from ..geometry import _axis_angle_to_rotation_np, _invert_impl
 from ..validation import check_option, check_points, check_same_device, check_scalar, check_transform
 from ._kabsch import _degeneracy, _singular_values
 
@@ -211,17 +212,6 @@ def _point_to_plane_system(moved, target, normals, idx, dist, max_dist, c):
     return A, np.array([b0, b1, b2, b3, b4, b5]), ss
 
 
-def _rotation_from_rotvec(omega: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula for one rotation vector (3,) -> (3, 3); a series near zero."""
-    theta = math.sqrt(float(omega @ omega))
-    K = np.array([[0.0, -omega[2], omega[1]], [omega[2], 0.0, -omega[0]], [-omega[1], omega[0], 0.0]])
-    if theta < 1e-6:  # sin t / t and (1 - cos t) / t^2 to O(t^4), well below float64 resolution here
-        a, b = 1.0 - theta * theta / 6.0, 0.5 - theta * theta / 24.0
-    else:
-        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / (theta * theta)
-    return np.eye(3) + a * K + b * (K @ K)
-
-
 def _kabsch_from_moments(cp: np.ndarray, cq: np.ndarray, H: np.ndarray) -> np.ndarray:
     """(4, 4) rotation + translation from centroids and cross-covariance (the algebra of ``_kabsch_numpy``)."""
     U, _, Vh = np.linalg.svd(H)
@@ -252,7 +242,7 @@ def _point_to_plane_step(c: np.ndarray, A: np.ndarray, b: np.ndarray, ss: float,
     keep = lam > 1e-12 * max(lam[-1], 1e-300)
     x = V[:, keep] @ ((V[:, keep].T @ b) / lam[keep])
     omega, tau = x[:3] / scale, x[3:]
-    R = _rotation_from_rotvec(omega)
+    R = _axis_angle_to_rotation_np(omega)
     # p -> R (p - c) + c + tau
     T = np.eye(4)
     T[:3, :3] = R
@@ -276,14 +266,6 @@ def _motion_size(delta: np.ndarray, scale: float) -> float:
     """Rotation angle (radians) plus translation length over ``scale`` of a rigid (4, 4) motion."""
     cos = min(max((delta[0, 0] + delta[1, 1] + delta[2, 2] - 1.0) / 2.0, -1.0), 1.0)
     return math.acos(cos) + math.sqrt(delta[0, 3] ** 2 + delta[1, 3] ** 2 + delta[2, 3] ** 2) / scale
-
-
-def _invert_rigid(T: np.ndarray) -> np.ndarray:
-    """Closed-form inverse of a rigid (4, 4) float64 matrix (no validation; hot loop)."""
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
 
 
 def icp(
@@ -446,7 +428,7 @@ def icp(
         count, rmse, cp, amax = match(T)
         step = _motion_size(delta, max_dist)
         same_rmse = count == prev_count and abs(prev_rmse - rmse) <= tolerance * max(prev_rmse, 1e-300)
-        cycle = T_before_last is not None and _motion_size(T @ _invert_rigid(T_before_last), max_dist) < tolerance
+        cycle = T_before_last is not None and _motion_size(T @ _invert_impl(T_before_last), max_dist) < tolerance
         if step < tolerance or same_rmse or cycle:
             converged = True
             break
