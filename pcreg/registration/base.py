@@ -37,6 +37,10 @@ from ..validation import check_points, check_transform
 __all__ = ["BaseRegistrator", "RegistrationResult", "as_points", "load"]
 
 CONFIG_NAME = "config.json"
+DEFAULT_RRE_THRESHOLD = 15.0
+"""Degrees: :meth:`BaseRegistrator.score`'s rotation threshold when no protocol or threshold is given."""
+DEFAULT_RTE_THRESHOLD = 0.3
+"""Input units: :meth:`BaseRegistrator.score`'s translation threshold when no protocol or threshold is given."""
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -309,14 +313,14 @@ class BaseRegistrator:
         pairs: Iterable[Any],
         *,
         protocol: str | None = None,
-        rre_threshold: float | None = 15.0,
-        rte_threshold: float | None = 0.3,
+        rre_threshold: float | None = None,
+        rte_threshold: float | None = None,
     ) -> float:
         """Registration recall on pairs with known ground truth.
 
-        By default a pair succeeds when RRE < 15 degrees and RTE < 0.3 (input units). Pass
-        ``protocol="kitti"`` (and thresholds None) or other thresholds to change it; see
-        :func:`pcreg.metrics.registration_recall`.
+        With no protocol and no thresholds a pair succeeds when RRE < 15 degrees and RTE < 0.3 (input
+        units). Pass ``protocol="kitti"`` (or another of :data:`pcreg.metrics.PROTOCOLS`) and/or explicit
+        thresholds to change it; see :func:`pcreg.metrics.registration_recall`.
 
         Raises:
             ValueError: a pair without ``T_target_source``.
@@ -331,8 +335,8 @@ class BaseRegistrator:
                 raise ValueError(f"pairs[{i}] has no ground truth T_target_source; score needs it for every pair")
             gts.append(check_transform(T, f"pairs[{i}].T_target_source"))
         estimates = self.predict_many(pairs)
-        if protocol is not None and rre_threshold == 15.0 and rte_threshold == 0.3:
-            rre_threshold = rte_threshold = None
+        if protocol is None and rre_threshold is None and rte_threshold is None:
+            rre_threshold, rte_threshold = DEFAULT_RRE_THRESHOLD, DEFAULT_RTE_THRESHOLD
         return float(registration_recall(estimates, np.stack(gts), protocol, rre_threshold=rre_threshold,
                                          rte_threshold=rte_threshold))
 

@@ -149,6 +149,8 @@ def test_predict_many_and_score(small_pair):
     assert reg.score([small_pair]) == 1.0
     assert reg.score([small_pair], rre_threshold=1e-6, rte_threshold=1e-6) == 0.0
     assert reg.score([small_pair], protocol="kitti") == 1.0
+    assert reg.score([small_pair], rre_threshold=1e-6) == 0.0  # only a rotation condition
+    assert reg.score([small_pair], protocol="kitti", rte_threshold=1e-6) == 0.0  # a protocol, one threshold tightened
     with pytest.raises(ValueError, match=r"pairs\[0\] has no ground truth"):
         reg.score([(small_pair.source, small_pair.target)])
     with pytest.raises(TypeError, match=r"pairs\[0\] must be a RegistrationPair"):
