@@ -14,7 +14,7 @@ from .._numba import jit
 from ..exceptions import ConvergenceWarning
 from ..geometry import _axis_angle_to_rotation_np, _invert_impl
 from ..validation import check_option, check_points, check_same_device, check_scalar, check_transform
-from ._kabsch import _degeneracy, _singular_values
+from ._kabsch import _degeneracy, _singular_values, _transform_from_moments
 
 __all__ = ["IcpResult", "icp"]
 
@@ -212,19 +212,6 @@ def _point_to_plane_system(moved, target, normals, idx, dist, max_dist, c):
     return A, np.array([b0, b1, b2, b3, b4, b5]), ss
 
 
-def _kabsch_from_moments(cp: np.ndarray, cq: np.ndarray, H: np.ndarray) -> np.ndarray:
-    """(4, 4) rotation + translation from centroids and cross-covariance (the algebra of ``_kabsch_numpy``)."""
-    U, _, Vh = np.linalg.svd(H)
-    V, Ut = Vh.T, U.T
-    if np.linalg.det(V @ Ut) < 0:
-        V = V * np.array([1.0, 1.0, -1.0])
-    R = V @ Ut
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = cq - R @ cp
-    return T
-
-
 def _point_to_plane_step(c: np.ndarray, A: np.ndarray, b: np.ndarray, ss: float, count: int) -> np.ndarray:
     """One linearised point-to-plane update (4, 4): minimise sum(((R p + t - q) . n)^2) for small rotations.
 
@@ -418,7 +405,7 @@ def icp(
                 if _degeneracy(sv, scale, eps)[0]:
                     failure = f"the {count} matched source points are collinear or coincident"
                     break
-            delta = _kabsch_from_moments(cp, cq, H)
+            delta = _transform_from_moments(cp[None], cq[None], H[None])[0]
         else:
             A, b, ss = _point_to_plane_system(moved, tgt, normals, idx, dist, max_dist, cp)
             delta = _point_to_plane_step(cp, A, b, ss, count)

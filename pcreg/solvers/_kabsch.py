@@ -60,6 +60,14 @@ def _kabsch_numpy(src: np.ndarray, tgt: np.ndarray, w: np.ndarray | None):
     xs = src - cs[:, None, :]
     xt = tgt - ct[:, None, :]
     H = np.einsum("bni,bn,bnj->bij", xs, w, xt)
+    return _transform_from_moments(cs, ct, H)
+
+
+def _transform_from_moments(cs: np.ndarray, ct: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """The Kabsch solution from weighted centroids (B, 3), (B, 3) and cross-covariance H (B, 3, 3) -> (B, 4, 4).
+
+    ``R = V diag(1, 1, det(V U^T)) U^T`` from ``H = U S V^T`` (a proper rotation), ``t = ct - R cs``.
+    """
     U, _, Vh = np.linalg.svd(H)
     V = Vh.swapaxes(-1, -2)
     Ut = U.swapaxes(-1, -2)
@@ -67,7 +75,7 @@ def _kabsch_numpy(src: np.ndarray, tgt: np.ndarray, w: np.ndarray | None):
     V = V * np.stack([np.ones_like(d), np.ones_like(d), d], -1)[:, None, :]
     R = V @ Ut
     t = ct - np.einsum("bij,bj->bi", R, cs)
-    T = np.zeros((src.shape[0], 4, 4))
+    T = np.zeros((H.shape[0], 4, 4))
     T[:, :3, :3] = R
     T[:, :3, 3] = t
     T[:, 3, 3] = 1.0
