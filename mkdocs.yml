@@ -17,8 +17,12 @@ nav:
   - User guide:
       - Registrators: guide/registration.md
       - Datasets and pair generators: guide/datasets.md
+      - Benchmark datasets: guide/benchmark-datasets.md
+      - Training data: guide/training-data.md
       - Serialization: guide/serialization.md
       - Neural building blocks: guide/neural-blocks.md
+      - The MT-PCR network: guide/mtpcr.md
+      - Training losses: guide/losses.md
       - Neighbour operations: guide/ops.md
       - Geometry and solvers: guide/geometry-and-solvers.md
       - Metrics: guide/metrics.md
@@ -33,6 +37,8 @@ nav:
       - pcreg.solvers: api/solvers.md
       - pcreg.metrics: api/metrics.md
       - pcreg.data and pcreg.io: api/data-io.md
+      - pcreg.data benchmark readers: api/data-benchmarks.md
+      - pcreg.data training data: api/data-training.md
       - pcreg.validation and pcreg.exceptions: api/validation.md
       - pcreg.viz and pcreg.cli: api/viz-cli.md
       - pcreg.nn.scan: api/nn-scan.md
@@ -41,7 +47,13 @@ nav:
       - pcreg.nn.hybrid: api/nn-hybrid.md
       - pcreg.nn.kpconv: api/nn-kpconv.md
       - pcreg.nn.backbone: api/nn-backbone.md
+      - pcreg.nn.keypoints: api/nn-keypoints.md
+      - pcreg.nn.matching: api/nn-matching.md
+      - pcreg.nn.compatibility: api/nn-compatibility.md
+      - pcreg.nn.coarse: api/nn-coarse.md
       - pcreg.nn.flops: api/nn-flops.md
+      - pcreg.losses: api/losses.md
+      - pcreg.models: api/models.md
   - Benchmarks: benchmarks.md
   - Gallery: gallery.md
 markdown_extensions:

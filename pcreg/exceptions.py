@@ -11,6 +11,7 @@ __all__ = [
     "ConvergenceWarning",
     "NotFittedError",
     "DegenerateInputError",
+    "UnsafePickleError",
 ]
 
 
@@ -30,4 +31,11 @@ class DegenerateInputError(ValueError):
     """The input is well formed but geometrically degenerate for the requested operation.
 
     Example: Kabsch on collinear points, where the rotation about the line is undetermined.
+    """
+
+
+class UnsafePickleError(ValueError):
+    """A pickle referenced a global outside the data-only allow-list (it could run code): it was not loaded.
+
+    Raised by :func:`pcreg.data.load_pickle` and :func:`pcreg.data.load_pth`; the message names the global.
     """

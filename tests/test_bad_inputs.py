@@ -21,6 +21,7 @@ CORR = np.stack([np.arange(64), np.arange(64)], axis=1)
 OUT = Path(tempfile.gettempdir()) / "pcreg-bad-inputs"  # nothing may be written there: errors come first
 ICP = registration.ICPRegistrator(voxel_size=0.2)
 FPFH = registration.FPFHRansacRegistrator(voxel_size=0.2)
+MTPCR_MODEL = __import__("pcreg.models", fromlist=["MTPCR"]).MTPCR("cpu-small")
 
 # (label, function of the bad array, name of the argument it lands in, fewest points accepted)
 CASES = [
@@ -55,6 +56,8 @@ CASES = [
     ("FPFHRansacRegistrator.register.source", lambda x: FPFH.register(x, TGT), "source", 1),
     ("FPFHRansacRegistrator.register.target", lambda x: FPFH.register(PTS, x), "target", 1),
     ("RegistrationPair.source", lambda x: data.RegistrationPair(x, TGT), "source", 1),
+    ("MTPCR.preprocess.source", lambda x: MTPCR_MODEL.preprocess(x, TGT), "source", 16),
+    ("MTPCR.preprocess.target", lambda x: MTPCR_MODEL.preprocess(PTS, x), "target", 16),
 ]
 
 

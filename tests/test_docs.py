@@ -10,7 +10,9 @@ README = DOCS.parent / "README.md"
 PAGES = sorted(DOCS.glob("*.md")) + sorted((DOCS / "guide").glob("*.md")) + [README]
 PUBLIC_MODULES = ("serialization", "ops", "geometry", "solvers", "metrics", "data", "io", "validation", "exceptions",
                   "registration", "features", "viz", "cli", "nn.scan", "nn.mamba", "nn.attention", "nn.hybrid",
-                  "nn.kpconv", "nn.backbone", "nn.flops")
+                  "nn.kpconv", "nn.backbone", "nn.flops", "nn.keypoints", "nn.matching", "nn.compatibility",
+                  "nn.coarse", "losses", "models", "models.mtpcr", "data.synthetic", "data.augment", "data.collate",
+                  "data.threedmatch", "data.kitti", "data.eth")
 BLOCK = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
 
 

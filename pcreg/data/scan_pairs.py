@@ -17,7 +17,6 @@ Examples:
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -27,7 +26,8 @@ import numpy as np
 from .._array import to_numpy
 from ..geometry import apply_transform, invert_transform, random_rotation, random_transform
 from ..ops import grid_subsample, knn, radius_neighbors
-from ..validation import check_option, check_points, check_random_state, check_scalar, check_transform
+from ..validation import check_option, check_points, check_scalar, check_transform
+from ._sequence import PairSequence, _seed_of
 from .pair import RegistrationPair
 
 __all__ = ["ScanPairs", "overlap_ratio"]
@@ -119,7 +119,7 @@ class _Candidate:
     separation: float = 0.0
 
 
-class ScanPairs(Sequence):
+class ScanPairs(PairSequence):
     """A seeded dataset of registration pairs cut from real scans.
 
     Each pair is made from one scan in six steps:
@@ -254,17 +254,6 @@ class ScanPairs(Sequence):
     def __len__(self) -> int:
         return self.num_pairs
 
-    def __getitem__(self, index: Any) -> Any:
-        if isinstance(index, slice):
-            return [self[i] for i in range(*index.indices(self.num_pairs))]
-        if isinstance(index, bool) or not isinstance(index, numbers.Integral):
-            raise TypeError(f"ScanPairs indices must be integers or slices, got {type(index).__name__}")
-        i = int(index)
-        if i < 0:
-            i += self.num_pairs
-        if not 0 <= i < self.num_pairs:
-            raise IndexError(f"pair index {int(index)} is out of range for {self.num_pairs} pairs")
-        return self._make_pair(i)
 
     def __repr__(self) -> str:
         return (
@@ -356,14 +345,7 @@ class ScanPairs(Sequence):
         """Steps 5-6: shuffle the views, move the source, record the exact pose and the overlap."""
         source = source[rng.permutation(source.shape[0])]
         target = target[rng.permutation(target.shape[0])]
-        centre = source.mean(axis=0)
-        if self.max_translation is None:
-            reach = float(np.sqrt(((source - centre) ** 2).sum(axis=1).mean()))
-        else:
-            reach = self.max_translation
-        motion = random_transform(rng, self.max_rotation, reach)
-        motion[:3, 3] += centre - motion[:3, :3] @ centre  # rotate about the source view's centroid
-        source = apply_transform(source, motion)
+        source, motion = _move_source(source, rng, self.max_rotation, self.max_translation)
         T = invert_transform(motion)
         extras = {
             "cloud": scan.name,
@@ -556,15 +538,6 @@ def _check_points_per_view(value: Any) -> tuple[int, int] | None:
     return low, high
 
 
-def _seed_of(random_state: Any) -> int:
-    if isinstance(random_state, (numbers.Integral, np.integer)) and not isinstance(random_state, bool):
-        check_random_state(random_state)  # rejects negative seeds
-        return int(random_state)
-    if random_state is None:
-        return int(np.random.SeedSequence().entropy)
-    return int(check_random_state(random_state).integers(2**63))
-
-
 def _is_array(x: Any) -> bool:
     return isinstance(x, np.ndarray) or type(x).__module__.startswith("torch")
 
@@ -597,3 +570,16 @@ def _check_names(names: Any, count: int, default: list[str]) -> list[str]:
     if len(set(names)) != count:
         raise ValueError(f"names must be unique, got {names!r}")
     return names
+
+
+def _move_source(source: np.ndarray, rng: np.random.Generator, max_rotation: float,
+                 max_translation: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Move a view by a random rigid motion about its centroid; returns (moved view, motion).
+
+    ``max_translation=None`` uses the view's RMS radius.
+    """
+    centre = source.mean(axis=0)
+    reach = float(np.sqrt(((source - centre) ** 2).sum(axis=1).mean())) if max_translation is None else max_translation
+    motion = random_transform(rng, max_rotation, reach)
+    motion[:3, 3] += centre - motion[:3, :3] @ centre  # rotate about the view's centroid
+    return apply_transform(source, motion), motion

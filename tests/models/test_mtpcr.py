@@ -1,0 +1,231 @@
+"""MT-PCR assembled: shapes of every intermediate, ablation switches, config round trip, a few training steps."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pcreg.data import load_lidar_pair
+from pcreg.geometry import apply_transform, random_transform
+from pcreg.models import CONFIG_PRESETS, MTPCR, MTPCRConfig, MTPCRInputs, MTPCROutput
+from pcreg.models.mtpcr import KEYPOINT_NODE_RADIUS_3DMATCH, KEYPOINT_NODE_RADIUS_KITTI
+
+SMALL = dict(max_points=1500, num_blocks=2, orders=("z", "z"))
+
+
+def _toy_pair(seed=0, n=2500, scale=20.0):
+    """A LiDAR-scale cloud (ground, walls, boxes) and its rigidly moved copy with fresh sampling."""
+    rng = np.random.default_rng(seed)
+    ground = np.c_[rng.uniform(-scale, scale, (n, 2)), rng.normal(0, 0.02, n)]
+    wall = np.c_[rng.uniform(-scale, scale, n // 2), np.full(n // 2, scale * 0.6), rng.uniform(0, 5, n // 2)]
+    box = rng.uniform([-4, -4, 0], [3, 2, 3], (n // 2, 3))
+    pts = np.concatenate([ground, wall, box])
+    T = random_transform(max_angle=20.0, max_translation=2.0, rng=seed)
+    src = pts[rng.permutation(len(pts))[: int(0.9 * len(pts))]]
+    tgt = apply_transform(pts[rng.permutation(len(pts))[: int(0.9 * len(pts))]], T)
+    return src, tgt, T
+
+
+@pytest.fixture(scope="module")
+def lidar_output():
+    torch.manual_seed(0)
+    pair = load_lidar_pair()
+    model = MTPCR(MTPCRConfig.preset("cpu-small", max_points=3000)).eval()
+    with torch.no_grad():
+        inputs = model.preprocess(pair.source, pair.target)
+        return inputs, model(inputs)
+
+
+def test_forward_on_the_lidar_pair_returns_every_intermediate(lidar_output):
+    inputs, out = lidar_output
+    assert isinstance(inputs, MTPCRInputs) and isinstance(out, MTPCROutput)
+    n, m = len(out.target_nodes), len(out.source_nodes)
+    assert out.transform.shape == (4, 4) and out.initial_transform.shape == (4, 4)
+    R = out.transform[:3, :3].double()
+    assert torch.allclose(R @ R.T, torch.eye(3, dtype=torch.float64), atol=1e-5)
+    assert abs(float(torch.linalg.det(R)) - 1) < 1e-5
+    assert out.coarse_scores.shape == (n, m)
+    assert len(out.spot_scores) == 3 and all(s.shape == (n, m) for s in out.spot_scores)
+    assert out.target_compatibility.shape == (n, 3) and out.source_compatibility.shape == (m, 3)
+    assert out.target_overlap.shape == (n,) and out.source_overlap.shape == (m,)
+    c = out.coarse_correspondences
+    assert c.dtype == torch.long and c.ndim == 2 and c.shape[1] == 2 and c.shape[0] > 0
+    assert int(c[:, 0].max()) < n and int(c[:, 1].max()) < m
+    assert len(set(c[:, 0].tolist())) == len(c)  # mutual nearest: one partner each
+    assert out.target_keypoints.shape == (n, 3) and out.target_sigma.shape == (n,)
+    assert bool((out.target_sigma > 0).all()) and bool((out.source_sigma > 0).all())
+    assert out.source_descriptors.shape[0] == m
+    k = len(out.keypoint_indices)
+    p = out.candidate_points.shape[1]
+    assert out.anchor_points.shape == (k, 3) and out.candidate_points.shape == (k, p, 3)
+    assert out.candidate_mask.shape == (k, p) and out.matching_logits.shape == (k, p)
+    assert out.virtual_points.shape == (k, 3) and out.inlier_weights.shape == (k,)
+    assert bool(((out.inlier_weights > 0) & (out.inlier_weights < 1)).all())
+    d = len(out.dense_source)
+    assert out.dense_target.shape == (d, 3) and out.dense_weights.shape == (d,)
+    assert torch.equal(out.dense_source, out.source_dense)
+    for name in ("transform", "coarse_scores", "target_keypoints", "virtual_points", "dense_target"):
+        assert torch.isfinite(getattr(out, name)).all(), name
+    # levels are nested: nodes are coarser than the dense points, superpoints coarser still
+    assert len(out.target_superpoints) < n < len(out.target_dense)
+    assert inputs.target_nodes.shape == (n, 3)
+
+
+def test_virtual_points_lie_in_the_hull_of_their_candidates(lidar_output):
+    _, out = lidar_output
+    lo = out.candidate_points.min(1).values - 1e-4
+    hi = out.candidate_points.max(1).values + 1e-4
+    assert bool(((out.virtual_points >= lo) & (out.virtual_points <= hi)).all())
+
+
+def test_forward_is_deterministic():
+    src, tgt, _ = _toy_pair()
+    torch.manual_seed(1)
+    model = MTPCR(MTPCRConfig.preset("cpu-small", **SMALL)).eval()
+    with torch.no_grad():
+        a = model(model.preprocess(src, tgt))
+        b = model(model.preprocess(src, tgt))
+    assert torch.equal(a.transform, b.transform)
+    assert torch.equal(a.coarse_correspondences, b.coarse_correspondences)
+
+
+@pytest.mark.parametrize("changes", [
+    dict(block="hybrid", cross_attention="linear"),
+    dict(block="mamba"),
+    dict(block="transformer"),
+    dict(block="geometric"),
+    dict(orders=("hilbert", "xyz")),
+    dict(orders=("z-trans", "hilbert-trans"), order_indicator=True),
+    dict(depth=10, serialization_grid=None),
+    dict(seed_criterion="below", use_overlap_head=False),
+])
+def test_ablation_switches_build_and_run(changes):
+    src, tgt, _ = _toy_pair(seed=2, n=1500)
+    torch.manual_seed(0)
+    model = MTPCR(MTPCRConfig.preset("cpu-small", **{**SMALL, "max_points": 1000, **changes})).eval()
+    with torch.no_grad():
+        out = model(model.preprocess(src, tgt))
+    assert out.transform.shape == (4, 4) and torch.isfinite(out.transform).all()
+    assert (out.target_overlap is None) == (not model.config.use_overlap_head)
+
+
+def test_order_indicator_and_orders_reach_the_mamba_layers():
+    model = MTPCR(MTPCRConfig.preset("cpu-small", orders=("z", "hilbert", "xyz"), order_indicator=True))
+    encoders = [blk.self_stage for blk in model.coarse.superpoint_stack.blocks]
+    assert [e.orders for e in encoders] == [("z",), ("hilbert",), ("xyz",)]
+    assert all(e.order_indicator for e in encoders)
+    plain = MTPCR("cpu-small")
+    assert not any(b.self_stage.order_indicator for b in plain.coarse.superpoint_stack.blocks)
+
+
+def test_presets_match_the_method():
+    d3, kitti = CONFIG_PRESETS["3dmatch"], CONFIG_PRESETS["kitti"]
+    assert d3.backbone.voxel_size == 0.025 and kitti.backbone.voxel_size == 0.3
+    assert d3.keypoint_node_radius == pytest.approx(0.316, abs=1e-3) == KEYPOINT_NODE_RADIUS_3DMATCH
+    assert kitti.keypoint_node_radius == pytest.approx(1.342, abs=1e-3) == KEYPOINT_NODE_RADIUS_KITTI
+    assert (d3.sigma_c, kitti.sigma_c, d3.patch_k, kitti.patch_k) == (0.15, 1.8, 16, 24)
+    assert (d3.local_matching_radius, kitti.local_matching_radius) == (0.15, 0.75)
+    assert d3.use_overlap_head and not kitti.use_overlap_head
+    assert d3.orders == ("z", "z", "z") and not d3.order_indicator and d3.block == "hybrid"
+    assert (d3.hidden_dim, d3.num_heads, d3.num_blocks, d3.num_seeds, d3.spot_k) == (128, 4, 3, 48, 12)
+
+
+def test_full_size_presets_build():
+    for name in ("3dmatch", "kitti"):
+        model = MTPCR(name)
+        assert model.backbone.widths[-1] == (1024 if name == "3dmatch" else 2048)
+
+
+def test_config_json_round_trip():
+    cfg = MTPCRConfig.preset("cpu-small", orders=("z", "hilbert", "z"))
+    again = MTPCRConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert again == cfg
+
+
+@pytest.mark.parametrize("changes, match", [
+    (dict(block="attention"), "block"),
+    (dict(orders=("zz",)), "orders"),
+    (dict(cross_attention="sparse"), "cross_attention"),
+    (dict(hidden_dim=30), "num_heads"),
+    (dict(local_matching_radius=0.0), "local_matching_radius"),
+    (dict(seed_criterion="middle"), "seed_criterion"),
+    (dict(max_points=3), "max_points"),
+    (dict(bogus=1), "bogus"),
+])
+def test_bad_configs_name_the_field(changes, match):
+    with pytest.raises(ValueError, match=match):
+        MTPCRConfig.preset("cpu-small", **changes)
+
+
+def test_bad_inputs():
+    model = MTPCR(MTPCRConfig.preset("cpu-small", **SMALL))
+    with pytest.raises(ValueError, match="unknown MT-PCR preset"):
+        MTPCR("modelnet")
+    with pytest.raises(TypeError, match="preprocess"):
+        model((np.zeros((10, 3)), np.zeros((10, 3))))
+    with pytest.raises(ValueError, match="source"):
+        model.preprocess(np.full((100, 3), np.nan), np.zeros((100, 3)))
+    with pytest.raises(ValueError, match="too small"):
+        model.preprocess(np.random.default_rng(0).uniform(0, 0.5, (100, 3)), np.random.default_rng(1).uniform(0, 0.5, (100, 3)))
+    src, tgt, _ = _toy_pair(n=1500)
+    inputs = model.preprocess(src, tgt)
+    with pytest.raises(ValueError, match="coarse_mask"):
+        model(inputs, coarse_mask=torch.ones(3, 3, dtype=torch.bool))
+
+
+def test_teacher_forcing_keeps_only_true_coarse_pairs():
+    src, tgt, T = _toy_pair(seed=3, n=2000)
+    torch.manual_seed(0)
+    model = MTPCR(MTPCRConfig.preset("cpu-small", **SMALL)).eval()
+    inputs = model.preprocess(src, tgt)
+    mask = model.teacher_mask(inputs, T)
+    assert mask.shape == (len(inputs.target_nodes), len(inputs.source_nodes)) and bool(mask.any())
+    with torch.no_grad():
+        out = model(inputs, coarse_mask=mask)
+    c = out.coarse_correspondences
+    assert c.shape[0] > 0 and bool(mask[c[:, 0], c[:, 1]].all())
+
+
+def test_a_few_training_steps_decrease_the_loss_on_a_pair():
+    from pcreg.losses import MTPCRLoss
+
+    src, tgt, T = _toy_pair(seed=4, n=2000)
+    torch.manual_seed(0)
+    model = MTPCR(MTPCRConfig.preset("cpu-small", **SMALL))
+    criterion = MTPCRLoss(model.config.loss)
+    inputs = model.preprocess(src, tgt)
+    mask = model.teacher_mask(inputs, T)
+    T_t = torch.as_tensor(T, dtype=torch.float32)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(6):
+        out = model(inputs, coarse_mask=mask)
+        terms = criterion(out, T_t, pose=False)
+        opt.zero_grad()
+        terms["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 0.5)
+        opt.step()
+        losses.append(float(terms["total"].detach()))
+    assert all(np.isfinite(losses))
+    assert losses[-1] < losses[0], losses
+
+
+def test_forward_on_a_synthetic_scene_pair():
+    from pcreg.data import RandomScale, SyntheticScenes
+
+    pair = SyntheticScenes(1, random_state=0)[0]
+    cfg = MTPCRConfig.preset("cpu-small", **SMALL)
+    # the scenes are in metres at 2.5 cm voxels; cpu-small works on KITTI's 0.3 m geometry
+    pair = RandomScale(cfg.voxel_size / 0.025, cfg.voxel_size / 0.025)(pair, np.random.default_rng(0))
+    torch.manual_seed(0)
+    model = MTPCR(cfg).eval()
+    with torch.no_grad():
+        inputs = model.preprocess(pair.source, pair.target)
+        out = model(inputs)
+    assert out.transform.shape == (4, 4) and torch.isfinite(out.transform).all()
+    assert out.coarse_correspondences.shape[0] > 0
+    assert out.target_sigma.shape == (len(out.target_nodes),)
+    assert out.inlier_weights.shape == (len(out.keypoint_indices),)
+    mask = model.teacher_mask(inputs, pair.T_target_source)
+    assert bool(mask.any())  # the pair overlaps: true node pairs exist for the losses
