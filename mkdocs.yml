@@ -23,6 +23,8 @@ nav:
       - Neural building blocks: guide/neural-blocks.md
       - The MT-PCR network: guide/mtpcr.md
       - Training losses: guide/losses.md
+      - Training: guide/training.md
+      - Evaluation: guide/evaluation.md
       - Neighbour operations: guide/ops.md
       - Geometry and solvers: guide/geometry-and-solvers.md
       - Metrics: guide/metrics.md
@@ -30,6 +32,8 @@ nav:
       - Visualization: guide/visualization.md
   - API reference:
       - pcreg.registration: api/registration.md
+      - pcreg.registration.learned: api/registration-learned.md
+      - pcreg.registration.evaluation: api/registration-evaluation.md
       - pcreg.features: api/features.md
       - pcreg.serialization: api/serialization.md
       - pcreg.ops: api/ops.md
@@ -54,6 +58,7 @@ nav:
       - pcreg.nn.flops: api/nn-flops.md
       - pcreg.losses: api/losses.md
       - pcreg.models: api/models.md
+      - pcreg.training: api/training.md
   - Benchmarks: benchmarks.md
   - Gallery: gallery.md
 markdown_extensions:

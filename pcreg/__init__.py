@@ -17,12 +17,13 @@ import importlib
 from ._version import __version__
 
 _SUBMODULES = frozenset(
-    {"data", "exceptions", "features", "geometry", "io", "metrics", "nn", "ops", "registration", "serialization",
-     "solvers", "validation", "viz"}
+    {"data", "exceptions", "features", "geometry", "io", "losses", "metrics", "models", "nn", "ops", "registration",
+     "serialization", "solvers", "training", "validation", "viz"}
 )
 # Estimators and their result, re-exported from pcreg.registration.
 _ESTIMATORS = frozenset(
-    {"BaseRegistrator", "FPFHRansacRegistrator", "ICPRegistrator", "RegistrationPipeline", "RegistrationResult", "load"}
+    {"BaseRegistrator", "FPFHRansacRegistrator", "ICPRegistrator", "MTPCRRegistrator", "RegistrationPipeline",
+     "RegistrationResult", "load"}
 )
 
 __all__ = ["__version__", *sorted(_ESTIMATORS), *sorted(_SUBMODULES)]

@@ -1,7 +1,11 @@
-"""The ``pcreg`` command line: ``register``, ``demo``, ``bench`` and ``--version``.
+"""The ``pcreg`` command line: ``register``, ``evaluate``, ``train``, ``demo``, ``bench`` and ``--version``.
 
 Bad input ends with a one-line error on stderr and exit code 2; a registration that the method reports
 as failed (``converged=False``) exits with 1 after printing its result.
+
+Data specs of ``evaluate --data`` and ``train --data`` (see :data:`DATA_SPECS`): ``lidar``,
+``synthetic:N[:seed]``, ``scans:N:path1,path2,...``, ``3dmatch:ROOT[:benchmark]``, ``kitti:ROOT[:split]``,
+``eth:ROOT``.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import numpy as np
 
 from ._version import __version__
 
-__all__ = ["main", "METHODS"]
+__all__ = ["main", "METHODS", "LEARNED_METHODS", "DATA_SPECS", "build_parser", "load_data"]
 
 
 def _fpfh_ransac(voxel_size: float, seed: int):
@@ -44,6 +48,59 @@ METHODS: dict[str, tuple[Callable[[float, int], object], str]] = {
     "icp": (_icp, "local: point-to-plane ICP from --init (identity by default)"),
 }
 """Registration methods of ``pcreg register --method``: name -> (factory(voxel_size, seed), description)."""
+
+
+def _load_mtpcr(voxel_size: float | None, seed: int, weights: str | None):
+    from .registration.base import CONFIG_NAME, load
+    from .registration.learned import MTPCRRegistrator
+
+    if weights is None:
+        try:
+            reg = MTPCRRegistrator.from_pretrained("cpu-small")
+        except FileNotFoundError:
+            raise _Failure("the shipped 'cpu-small' weights are not installed (pcreg/weights/cpu-small); "
+                           "pass --weights FOLDER (a folder written by pcreg train)") from None
+    else:
+        path = Path(weights)
+        if not path.exists():
+            raise _Failure(f"--weights {weights}: does not exist; give a folder written by pcreg train "
+                           "or a weights.pt file")
+        folder = path if path.is_dir() else path.parent
+        if (folder / CONFIG_NAME).is_file():
+            reg = load(folder)
+            if not isinstance(reg, MTPCRRegistrator):
+                raise _Failure(f"--weights {weights}: holds a {type(reg).__name__}, not an MTPCRRegistrator")
+        elif path.is_file():
+            reg = MTPCRRegistrator(weights=str(path)).fit()
+        else:
+            raise _Failure(f"--weights {weights}: a folder without {CONFIG_NAME}; give a folder written by "
+                           "pcreg train or a weights.pt file")
+    params = {"random_state": seed, "verbose": 0}
+    if voxel_size is not None:
+        params["voxel_size"] = voxel_size
+    return reg.set_params(**params)
+
+
+def _mtpcr(voxel_size: float | None, seed: int, weights: str | None = None):
+    return _load_mtpcr(voxel_size, seed, weights)
+
+
+def _mtpcr_icp(voxel_size: float | None, seed: int, weights: str | None = None):
+    from .registration import ICPRegistrator, RegistrationPipeline
+
+    reg = _load_mtpcr(voxel_size, seed, weights)
+    icp_voxel = voxel_size if voxel_size is not None else reg._model_config().voxel_size
+    return RegistrationPipeline([("mtpcr", reg), ("icp", ICPRegistrator(voxel_size=icp_voxel))])
+
+
+LEARNED_METHODS: dict[str, tuple[Callable[..., object], str]] = {
+    "mtpcr": (_mtpcr, "learned: MT-PCR with the shipped cpu-small weights, or --weights FOLDER"),
+    "mtpcr-icp": (_mtpcr_icp, "MT-PCR followed by point-to-plane ICP (a RegistrationPipeline)"),
+}
+"""Extra methods of ``pcreg evaluate --method``: name -> (factory(voxel_size, seed, weights), description)."""
+
+DEFAULT_VOXEL_SIZE = 0.05
+"""Voxel size of the classical methods when ``--voxel-size`` is not given (as ``pcreg register``)."""
 
 
 class _Failure(Exception):
@@ -110,6 +167,271 @@ def _bench(args: argparse.Namespace) -> int:
     return subprocess.call(cmd, cwd=folder.parent)
 
 
+# ---------------------------------------------------------------------------------------------------------
+# data specs
+# ---------------------------------------------------------------------------------------------------------
+
+DATA_SPECS: dict[str, str] = {
+    "lidar": "the bundled real LiDAR pair (1 pair)",
+    "synthetic:N[:seed]": "N SyntheticScenes pairs (indoor-like, metres; seed default --seed)",
+    "scans:N:path1,path2,...": "N ScanPairs views cut from point cloud files",
+    "3dmatch:ROOT[:benchmark]": "ThreeDMatchPairs (benchmark 3DMatch or 3DLoMatch, default 3DMatch)",
+    "kitti:ROOT[:split]": "KITTIPairs (split train, val or test; default test for evaluate, train for train)",
+    "eth:ROOT": "ETHPairs (the four ETH test scenes)",
+}
+"""The ``--data`` specs of ``pcreg evaluate`` and ``pcreg train``: spec -> description."""
+
+
+class _ConcatPairs:
+    """Several pair datasets as one sequence (lazy; passes ``set_epoch`` on)."""
+
+    def __init__(self, parts: list) -> None:
+        self.parts = parts
+        self._offsets = np.cumsum([0] + [len(p) for p in parts])
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    def __getitem__(self, i: int):
+        if not 0 <= i < len(self):
+            raise IndexError(f"pair index {i} out of range for {len(self)} pairs")
+        k = int(np.searchsorted(self._offsets, i, side="right") - 1)
+        return self.parts[k][i - int(self._offsets[k])]
+
+    def set_epoch(self, epoch: int) -> None:
+        for p in self.parts:
+            if hasattr(p, "set_epoch"):
+                p.set_epoch(epoch)
+
+
+def _spec_int(text: str, spec: str, what: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise _Failure(f"--data {spec}: {what} must be an integer, got {text!r}") from None
+    if value < (1 if what == "N" else 0):
+        raise _Failure(f"--data {spec}: {what} must be >= {1 if what == 'N' else 0}, got {value}")
+    return value
+
+
+def _one_spec(spec: str, *, seed: int, voxel_size: float | None, kitti_split: str):
+    kind, _, rest = spec.partition(":")
+    kind = kind.lower()
+    known = ", ".join(DATA_SPECS)
+    if kind == "lidar":
+        from .data import load_lidar_pair
+
+        if rest:
+            raise _Failure(f"--data {spec}: 'lidar' takes no arguments")
+        return [load_lidar_pair()]
+    if kind == "synthetic":
+        from .data import SyntheticScenes
+
+        n, _, s = rest.partition(":")
+        if not n:
+            raise _Failure(f"--data {spec}: expected synthetic:N[:seed], e.g. synthetic:8")
+        return SyntheticScenes(_spec_int(n, spec, "N"), random_state=_spec_int(s, spec, "seed") if s else seed)
+    if kind == "scans":
+        from .data import ScanPairs
+        from .io import read_points
+
+        n, _, paths = rest.partition(":")
+        if not n or not paths:
+            raise _Failure(f"--data {spec}: expected scans:N:path1,path2,..., e.g. scans:16:room.ply")
+        files = [Path(p) for p in paths.split(",") if p]
+        for f in files:
+            if not f.is_file():
+                raise _Failure(f"--data {spec}: file {str(f)!r} does not exist")
+        clouds = [read_points(f) for f in files]
+        return ScanPairs(clouds, num_pairs=_spec_int(n, spec, "N"), voxel_size=voxel_size, random_state=seed,
+                         names=[f.stem for f in files])
+    if kind in ("3dmatch", "kitti", "eth"):
+        if not rest:
+            raise _Failure(f"--data {spec}: expected {kind}:ROOT (the dataset folder)")
+        if kind == "eth":
+            from .data import ETHPairs
+
+            return ETHPairs(rest)
+        root, _, option = rest.partition(":")
+        if not Path(root).is_dir():
+            raise _Failure(f"--data {spec}: folder {root!r} does not exist")
+        if kind == "3dmatch":
+            from .data import ThreeDMatchPairs
+
+            return ThreeDMatchPairs(root, option or "3DMatch")
+        from .data import KITTIPairs
+
+        return KITTIPairs(root, option or kitti_split)
+    raise _Failure(f"unknown --data spec {spec!r}; use one of: {known}")
+
+
+def load_data(specs: Sequence[str], *, seed: int = 0, voxel_size: float | None = None,
+              kitti_split: str = "test") -> Sequence:
+    """The pairs that ``--data`` specs name (see :data:`DATA_SPECS`), concatenated lazily.
+
+    Args:
+        specs: the specs, e.g. ``["lidar", "synthetic:8:1"]``.
+        seed: random_state of generated data (``synthetic`` without a seed, ``scans``).
+        voxel_size: voxel size of ``scans`` pairs (None: ScanPairs' default).
+        kitti_split: split of a ``kitti:ROOT`` spec without one.
+
+    Returns:
+        One dataset, or a lazy concatenation of several (``len`` and indexing).
+
+    Raises:
+        ValueError: an unknown or malformed spec, or a missing file or folder (one line, naming ``--data``).
+
+    Examples:
+        >>> len(load_data(["lidar", "synthetic:2"]))
+        3
+    """
+    parts = []
+    for spec in specs:
+        try:
+            parts.append(_one_spec(spec, seed=seed, voxel_size=voxel_size, kitti_split=kitti_split))
+        except _Failure as exc:
+            raise ValueError(str(exc)) from None
+        except (ValueError, TypeError, OSError) as exc:
+            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise ValueError(f"--data {spec}: {first}") from None
+    return parts[0] if len(parts) == 1 else _ConcatPairs(parts)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# evaluate and train
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from .registration.evaluation import evaluate
+
+    if args.method in LEARNED_METHODS:
+        registrator = LEARNED_METHODS[args.method][0](args.voxel_size, args.seed, args.weights)
+    elif args.method in METHODS:
+        if args.weights:
+            raise _Failure(f"--weights is for the learned methods ({', '.join(LEARNED_METHODS)}), "
+                           f"not {args.method!r}")
+        registrator = METHODS[args.method][0](args.voxel_size or DEFAULT_VOXEL_SIZE, args.seed)
+    else:  # argparse's choices normally catch this
+        raise _Failure(f"unknown method {args.method!r}; choose one of {', '.join(_all_methods())}")
+    pairs = load_data(args.data, seed=args.seed, voxel_size=args.voxel_size)
+    report = evaluate(registrator, pairs, protocol=args.protocol, rre_threshold=args.rre_threshold,
+                      rte_threshold=args.rte_threshold, inlier_threshold=args.inlier_threshold,
+                      method=args.method, verbose=0 if args.quiet else 1)
+    print(report.to_markdown())
+    if args.json:
+        report.to_json(args.json)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _format_history(history: Sequence[dict]) -> str:
+    if not history:
+        return "(no finished epoch)"
+    keys: list[str] = []
+    for record in history:
+        keys += [k for k in record if k not in keys]
+    cells = [[_cell(r.get(k)) for k in keys] for r in history]
+    widths = [max(len(k), *(len(c[j]) for c in cells)) for j, k in enumerate(keys)]
+    lines = ["  ".join(k.rjust(w) for k, w in zip(keys, widths))]
+    lines += ["  ".join(c.rjust(w) for c, w in zip(row, widths)) for row in cells]
+    return "\n".join(lines)
+
+
+def _cell(value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, (bool, np.bool_)):
+        return str(bool(value))
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        return f"{float(value):.4g}"
+    return str(value)
+
+
+def _train_config(args: argparse.Namespace):
+    import json
+
+    config: str | dict = args.config
+    if args.config.endswith(".json"):
+        path = Path(args.config)
+        if not path.is_file():
+            raise _Failure(f"--config {args.config}: file does not exist")
+        try:
+            config = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise _Failure(f"--config {args.config}: not valid JSON ({exc})") from None
+        if not isinstance(config, dict):
+            raise _Failure(f"--config {args.config}: expected a JSON object of MTPCRConfig fields")
+    else:
+        from .models import CONFIG_PRESETS
+
+        if args.config not in CONFIG_PRESETS:
+            raise _Failure(f"unknown --config {args.config!r}; choose a preset ({', '.join(sorted(CONFIG_PRESETS))}) "
+                           "or a .json file of MTPCRConfig fields")
+    if args.max_points is not None:
+        config = {"preset": config, "max_points": args.max_points} if isinstance(config, str) \
+            else {**config, "max_points": args.max_points}
+    return config
+
+
+def _train(args: argparse.Namespace) -> int:
+    if args.resume and not args.checkpoint_dir:
+        raise _Failure("--resume needs --checkpoint-dir (the folder of the interrupted run's checkpoint)")
+    from .registration.learned import PRETRAINED
+
+    if args.weights is not None and args.weights not in PRETRAINED and not Path(args.weights).exists():
+        raise _Failure(f"--weights {args.weights}: does not exist")
+    config = _train_config(args)
+    pairs = load_data(args.data, seed=args.seed, voxel_size=args.voxel_size, kitti_split="train")
+    validation = None if not args.validation else load_data(args.validation, seed=args.seed + 1,
+                                                             voxel_size=args.voxel_size, kitti_split="val")
+    from .registration.learned import MTPCRRegistrator
+    from .training import init_distributed
+
+    rank, world = init_distributed()
+    reg = MTPCRRegistrator(
+        config=config, weights=args.weights, voxel_size=args.voxel_size, epochs=args.epochs, lr=args.lr,
+        checkpoint_dir=args.checkpoint_dir, max_time=args.max_time, max_steps_per_epoch=args.max_steps_per_epoch,
+        augmentation=args.augmentation, device=args.device, random_state=args.seed,
+        verbose=0 if (args.quiet or rank != 0) else 1,
+    )
+    reg.fit(pairs, validation=validation, resume=args.resume)
+    if rank == 0:
+        reg.save(args.out)
+        print(_format_history(reg.history_))
+        stopped = " (stopped early: --max-time; continue with --resume)" if getattr(reg, "stopped_early_", False) else ""
+        print(f"wrote {args.out}{stopped}")
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()  # the other ranks wait until rank 0 has saved
+        dist.destroy_process_group()
+    return 0
+
+
+def _all_methods() -> list[str]:
+    return sorted({*METHODS, *LEARNED_METHODS})
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = _non_negative_int(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError("must be > 0, got 0")
+    return value
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -140,6 +462,59 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--png", metavar="PATH", help="write a before/after picture")
     reg.add_argument("--seed", type=int, default=0, help="random_state of randomized methods (default 0)")
     reg.set_defaults(func=_register)
+
+    data_help = "data spec (repeatable): " + "; ".join(DATA_SPECS)
+    spec_epilog = "data specs:\n" + "\n".join(f"  {k:26s} {d}" for k, d in DATA_SPECS.items())
+    ev = sub.add_parser("evaluate", help="benchmark a method on pairs with ground truth (RR, RRE, RTE, IR, FMR, ...)",
+                        description="Register every pair of the --data specs and print the papers' metrics.",
+                        formatter_class=argparse.RawDescriptionHelpFormatter,
+                        epilog="methods:\n" + "\n".join(f"  {k:20s} {d}" for k, (_, d) in
+                                                         {**METHODS, **LEARNED_METHODS}.items())
+                        + "\n" + spec_epilog)
+    ev.add_argument("--method", choices=_all_methods(), required=True, help="registration method")
+    ev.add_argument("--weights", metavar="PATH", help="for mtpcr/mtpcr-icp: a folder written by pcreg train "
+                                                      "(default: the shipped cpu-small weights)")
+    ev.add_argument("--data", action="append", required=True, metavar="SPEC", help=data_help)
+    ev.add_argument("--voxel-size", type=_positive_float, default=None,
+                    help="voxel size of the data (classical methods default 0.05; mtpcr: the model's own)")
+    ev.add_argument("--protocol", help="recall protocol: 3dmatch, 3dlomatch, kitti, eth, eth-0.3m-2deg, ... "
+                                       "(default RRE < 15 deg and RTE < 0.3)")
+    ev.add_argument("--rre-threshold", type=_positive_float, help="degrees; replaces the protocol's")
+    ev.add_argument("--rte-threshold", type=_positive_float, help="data units; replaces the protocol's")
+    ev.add_argument("--inlier-threshold", type=_positive_float,
+                    help="correspondence inlier distance of IR/FMR, data units (default 0.1)")
+    ev.add_argument("--json", metavar="OUT.json", help="also write the full report (per-pair records) here")
+    ev.add_argument("--seed", type=int, default=0, help="random_state of methods and generated data (default 0)")
+    ev.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    ev.set_defaults(func=_evaluate)
+
+    tr = sub.add_parser("train", help="train MT-PCR on pairs and save the fitted Registrator folder",
+                        description="Train an MTPCRRegistrator (works under torchrun --nproc_per_node=K -m pcreg "
+                                    "train ...; rank 0 saves) and print the per-epoch history.",
+                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=spec_epilog)
+    tr.add_argument("--config", default="cpu-small",
+                    help="MT-PCR preset (cpu-small, 3dmatch, kitti) or a .json of MTPCRConfig fields")
+    tr.add_argument("--data", action="append", required=True, metavar="SPEC", help=data_help)
+    tr.add_argument("--out", required=True, metavar="FOLDER", help="where to save the fitted Registrator")
+    tr.add_argument("--epochs", type=_non_negative_int, default=10, help="training epochs (default 10)")
+    tr.add_argument("--lr", type=_positive_float, default=1e-4, help="AdamW learning rate (default 1e-4)")
+    tr.add_argument("--voxel-size", type=_positive_float, default=None,
+                    help="voxel size of the data (default: each pair's own, else the model's)")
+    tr.add_argument("--max-points", type=_positive_int, default=None,
+                    help="override the config's max_points per cloud (small values train fast)")
+    tr.add_argument("--max-steps-per-epoch", type=_positive_int, default=None, help="cap on pairs per epoch")
+    tr.add_argument("--augmentation", choices=["3dmatch", "kitti", "geotransformer_3dmatch"], default=None,
+                    help="joint augmentation of the training pairs (default none)")
+    tr.add_argument("--checkpoint-dir", metavar="DIR", help="folder of the training checkpoint (for --resume)")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --checkpoint-dir")
+    tr.add_argument("--max-time", type=_positive_float, default=None, metavar="SECONDS",
+                    help="stop after this many seconds (with a checkpoint)")
+    tr.add_argument("--weights", metavar="PATH", help="start from these weights (file, folder or pretrained name)")
+    tr.add_argument("--validation", action="append", metavar="SPEC", help="validation data spec (repeatable)")
+    tr.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:<i> (default auto)")
+    tr.add_argument("--seed", type=int, default=0, help="random_state of training and generated data (default 0)")
+    tr.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    tr.set_defaults(func=_train)
 
     demo = sub.add_parser("demo", help="register the bundled real LiDAR pair and draw it",
                           description="Register the bundled LiDAR pair, print the errors against its ground "

@@ -1,11 +1,13 @@
-"""The demo behind ``make demo`` / ``pcreg demo``: a real global registration, with a picture.
+"""The demo behind ``make demo`` / ``pcreg demo``: a real global registration with MT-PCR, with a picture.
 
-1. Load the bundled real LiDAR pair and move its source by a large seeded random motion (up to 180
-   degrees and 5 m), so that no local method could start from the identity.
-2. Register it with pcreg's classical pipeline: voxel downsampling, FPFH features, pcreg's numba RANSAC,
-   point-to-plane ICP (:class:`pcreg.registration.FPFHRansacRegistrator`).
+1. Load the bundled real LiDAR pair and move its source by a seeded random motion (up to 45 degrees and
+   5 m), so that no local method could start from the identity.
+2. Register it with the shipped MT-PCR weights (:meth:`pcreg.registration.MTPCRRegistrator.from_pretrained`)
+   refined by point-to-plane ICP, and, for comparison, with pcreg's classical pipeline (FPFH, numba RANSAC,
+   ICP: :class:`pcreg.registration.FPFHRansacRegistrator`).
 3. Print the rotation and translation errors against the ground truth after each stage, and the timings.
-4. Write a before/after PNG (:func:`pcreg.viz.render_registration`).
+4. Write a before/after PNG (:func:`pcreg.viz.render_registration`) of the MT-PCR result (of the classical
+   one, said so, if MT-PCR failed on this pair).
 
 Run it with ``python -m pcreg.demo [--png PATH]`` or ``pcreg demo``.
 """
@@ -21,13 +23,36 @@ import numpy as np
 
 VOXEL = 0.3
 SEED = 2026
+MAX_ANGLE = 45.0  # within the rotations the shipped model was trained on (60 degrees)
+RRE_OK, RTE_OK = 1.0, 0.2
 
 
 def _warm_up(source: np.ndarray, target: np.ndarray, registrator) -> None:
-    """Run the pipeline once on a few points, so the timings exclude numba's first compilation."""
+    """Run a method once on a few points, so the timings exclude numba's first compilation."""
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # a 2000-point toy run is not meant to succeed
-        registrator.register(source[::40], target[::40])
+        warnings.simplefilter("ignore")  # a toy run is not meant to succeed
+        registrator.register(source[::20], target[::20])
+
+
+def _errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    from .metrics import rotation_error, translation_error
+
+    return float(rotation_error(T, T_gt)), float(translation_error(T, T_gt))
+
+
+def _run(label: str, registrator, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, stages):
+    _warm_up(source, target, registrator)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = registrator.register(source, target)
+    print(f"\n{label}: {registrator!r}")
+    print(f"  {'stage':24s} {'RRE (deg)':>10s} {'RTE (m)':>9s}")
+    for name, T in stages(result):
+        rre, rte = _errors(T, T_gt)
+        print(f"  {name:24s} {rre:10.3f} {rte:9.3f}")
+    print(f"  time {result.info['timings']['total'] * 1e3:.0f} ms, fitness {result.fitness:.3f}")
+    rre, rte = _errors(result.transformation, T_gt)
+    return result, rre < RRE_OK and rte < RTE_OK
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -37,38 +62,42 @@ def main(argv: list[str] | None = None) -> int:
 
     from .data import load_lidar_pair
     from .geometry import apply_transform, compose, invert_transform, random_transform
-    from .metrics import rotation_error, translation_error
+    from .metrics import rotation_error
+    from .registration import ICPRegistrator, MTPCRRegistrator, RegistrationPipeline
     from .registration.classical import FPFHRansacRegistrator
     from .viz import render_registration
 
     pair = load_lidar_pair()
-    motion = random_transform(np.random.default_rng(SEED), max_angle=180.0, max_translation=5.0)
+    motion = random_transform(np.random.default_rng(SEED), max_angle=MAX_ANGLE, max_translation=5.0)
     source = apply_transform(pair.source, motion)
     T_gt = compose(pair.T_target_source, invert_transform(motion))
     print(f"pcreg demo: bundled real LiDAR pair, {len(source)} source and {len(pair.target)} target points;")
     print(f"  the source is moved by a random motion of {rotation_error(motion, np.eye(4)):.1f} deg and "
           f"{np.linalg.norm(motion[:3, 3]):.2f} m (seed {SEED})")
 
-    registrator = FPFHRansacRegistrator(voxel_size=VOXEL, random_state=0)
     t0 = time.perf_counter()
-    _warm_up(source, pair.target, registrator)
-    print(f"  numba kernels ready in {time.perf_counter() - t0:.1f} s (compiled once, then cached on disk)")
+    mtpcr = RegistrationPipeline([("mtpcr", MTPCRRegistrator.from_pretrained("cpu-small", verbose=0)),
+                                  ("icp", ICPRegistrator(voxel_size=VOXEL))])
+    learned, learned_ok = _run(
+        "MT-PCR (shipped cpu-small weights) + ICP", mtpcr, source, pair.target, T_gt,
+        lambda r: (("initial (identity)", np.eye(4)), ("MT-PCR", r.info["steps"]["mtpcr"].transformation),
+                   ("+ ICP refinement", r.transformation)))
+    classical, classical_ok = _run(
+        "classical FPFH + RANSAC + ICP", FPFHRansacRegistrator(voxel_size=VOXEL, random_state=0), source,
+        pair.target, T_gt,
+        lambda r: (("FPFH + RANSAC", r.info.get("ransac_transformation", r.transformation)),
+                   ("+ ICP refinement", r.transformation)))
+    print(f"\n  (numba kernels compile once, then load from the disk cache; this run: "
+          f"{time.perf_counter() - t0:.1f} s in all)")
 
-    result = registrator.register(source, pair.target)
-    coarse = result.info.get("ransac_transformation", result.transformation)
-    print(f"\n{registrator!r}")
-    print(f"  {'stage':22s} {'RRE (deg)':>10s} {'RTE (m)':>9s}")
-    for label, T in (("initial (identity)", np.eye(4)), ("FPFH + RANSAC", coarse), ("+ ICP refinement", result.transformation)):
-        print(f"  {label:22s} {rotation_error(T, T_gt):10.3f} {translation_error(T, T_gt):9.3f}")
-    timings = ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in result.info["timings"].items())
-    print(f"  timings: {timings}")
-    print(f"  fitness {result.fitness:.3f}, inlier RMSE {result.inlier_rmse:.3f} m, converged={result.converged}")
-
-    path = render_registration(source, pair.target, result.transformation, args.png,
-                               title="pcreg demo: FPFH + RANSAC + ICP on a real LiDAR pair")
+    if learned_ok:
+        shown, title = learned, "pcreg demo: MT-PCR + ICP on a real LiDAR pair"
+    else:
+        print("\nMT-PCR did not register this pair within 1 deg / 0.2 m; the picture shows the classical result")
+        shown, title = classical, "pcreg demo: FPFH + RANSAC + ICP on a real LiDAR pair (MT-PCR failed)"
+    path = render_registration(source, pair.target, shown.transformation, args.png, title=title)
     print(f"\nwrote {path}")
-    ok = rotation_error(result.transformation, T_gt) < 1.0 and translation_error(result.transformation, T_gt) < 0.2
-    return 0 if ok else 1
+    return 0 if (learned_ok or classical_ok) else 1
 
 
 if __name__ == "__main__":

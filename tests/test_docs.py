@@ -12,7 +12,8 @@ PUBLIC_MODULES = ("serialization", "ops", "geometry", "solvers", "metrics", "dat
                   "registration", "features", "viz", "cli", "nn.scan", "nn.mamba", "nn.attention", "nn.hybrid",
                   "nn.kpconv", "nn.backbone", "nn.flops", "nn.keypoints", "nn.matching", "nn.compatibility",
                   "nn.coarse", "losses", "models", "models.mtpcr", "data.synthetic", "data.augment", "data.collate",
-                  "data.threedmatch", "data.kitti", "data.eth")
+                  "data.threedmatch", "data.kitti", "data.eth", "registration.evaluation", "registration.learned",
+                  "training")
 BLOCK = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
 
 

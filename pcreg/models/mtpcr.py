@@ -273,7 +273,7 @@ CONFIG_PRESETS: dict[str, MTPCRConfig] = {
     ),
     # a small network for 2 CPU cores, on KITTI's geometry (0.3 voxels); rescale inputs to use it elsewhere
     "cpu-small": MTPCRConfig(
-        BACKBONE_PRESETS["cpu-small"], max_points=6000, hidden_dim=64, group_norm=8, coarse_dim=64, sigma_c=1.8,
+        BACKBONE_PRESETS["cpu-small"], max_points=4000, hidden_dim=64, group_norm=8, coarse_dim=64, sigma_c=1.8,
         sigma_d=4.8, use_overlap_head=True, detector_k=16, keypoint_embed_dim=32, descriptor_dim=32,
         keypoint_node_radius=KEYPOINT_NODE_RADIUS_KITTI, patch_k=16, filter_sigma=1.0, filter_layers=2,
         local_matching_radius=0.75, fine_descriptor_dim=16, pretrain_feat_epochs=1, overlap_threshold=0.2,

@@ -1,11 +1,18 @@
 """Registrators: estimator objects with ``fit`` / ``register`` / ``predict`` / ``score`` / ``save``.
 
-See :class:`BaseRegistrator` for the contract every method follows.
+See :class:`BaseRegistrator` for the contract every method follows. :class:`MTPCRRegistrator` (the learned
+MT-PCR) loads lazily: it imports torch.
 """
+
+from typing import TYPE_CHECKING
 
 from .base import BaseRegistrator, RegistrationResult, as_points, load
 from .classical import FPFHRansacRegistrator, ICPRegistrator
+from .evaluation import EvaluationReport, evaluate
 from .pipeline import RegistrationPipeline
+
+if TYPE_CHECKING:
+    from .learned import MTPCRRegistrator
 
 __all__ = [
     "BaseRegistrator",
@@ -13,6 +20,17 @@ __all__ = [
     "RegistrationPipeline",
     "FPFHRansacRegistrator",
     "ICPRegistrator",
+    "MTPCRRegistrator",
+    "EvaluationReport",
+    "evaluate",
     "as_points",
     "load",
 ]
+
+
+def __getattr__(name: str):
+    if name == "MTPCRRegistrator":
+        from .learned import MTPCRRegistrator
+
+        return MTPCRRegistrator
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,414 @@
+"""The MT-PCR training loop: AdamW, step decay, gradient clipping, teacher forcing, checkpoints, resume, DDP.
+
+One optimisation step per pair (batch size 1, as CAST). The data order of epoch ``e`` is a permutation drawn
+from ``(random_state, e)``, and every step's randomness (the ``max_points`` subsets, dropout) derives from
+``(random_state, global step)`` inside a forked RNG, so a run resumed from a checkpoint continues exactly as
+if it had never stopped. Checkpoints are written atomically every ``checkpoint_every`` steps, at the end of
+each epoch, when ``max_time`` runs out and at the end.
+
+Under ``torchrun`` (``torch.distributed`` initialised, world size > 1) the model is wrapped in
+:class:`torch.nn.parallel.DistributedDataParallel` (gloo on CPU, nccl on GPUs): rank ``r`` takes every
+``world``-th pair of the epoch's order, gradients are averaged by DDP, rank 0 validates and writes the
+checkpoints.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from ..losses import LOSS_TERMS, MTPCRLoss
+from ..metrics import rotation_error, translation_error
+from .checkpoint import load_checkpoint, save_checkpoint
+
+__all__ = ["Trainer", "TrainingState", "CHECKPOINT_NAME", "VALIDATION_RTE_VOXELS"]
+
+logger = logging.getLogger(__name__)
+
+CHECKPOINT_NAME = "last.pt"
+"""File name of the rolling checkpoint inside ``checkpoint_dir``."""
+
+VALIDATION_RTE_VOXELS = 12.0
+"""Default validation translation threshold in input voxels (3DMatch's 0.3 m at 2.5 cm voxels)."""
+
+_MAX_SKIPS = 8
+
+
+@dataclass
+class TrainingState:
+    """Where a run stands; saved in every checkpoint.
+
+    Attributes:
+        epoch: current epoch (0-based).
+        position: pairs of the current epoch's order already used by this rank.
+        global_step: optimisation steps taken so far.
+        history: one dict per finished epoch (mean loss terms, validation recall, seconds).
+        running: sums of the loss terms of the current epoch and their count.
+    """
+
+    epoch: int = 0
+    position: int = 0
+    global_step: int = 0
+    history: list[dict[str, float]] = field(default_factory=list)
+    running: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form for the checkpoint."""
+        return {"epoch": self.epoch, "position": self.position, "global_step": self.global_step,
+                "history": [dict(h) for h in self.history], "running": dict(self.running)}
+
+
+class _LossModule(nn.Module):
+    """Model + loss in one forward, so DDP sees a dict of tensors."""
+
+    def __init__(self, model: nn.Module, criterion: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+        self.criterion = criterion
+
+    def forward(self, inputs: Any, T: Tensor, coarse_mask: Tensor | None, pose: bool) -> dict[str, Tensor]:
+        out = self.model(inputs, coarse_mask=coarse_mask)
+        return self.criterion(out, T, pose=pose)
+
+
+def _distributed() -> tuple[int, int]:
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _seed(*parts: int) -> int:
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, dtype=np.uint64)[0] >> 1)
+
+
+class Trainer:
+    """Train an :class:`~pcreg.models.MTPCR` on pairs with known ``T_target_source`` (CAST's recipe).
+
+    Args:
+        model: the network (trained in place).
+        epochs: number of epochs.
+        lr: AdamW learning rate (CAST: 1e-4).
+        weight_decay: AdamW weight decay (1e-4).
+        lr_step: epochs between learning-rate decays (StepLR; CAST: 5).
+        lr_gamma: decay factor (0.9).
+        grad_clip: gradient-norm clip (0.5).
+        pretrain_epochs: first epochs trained with teacher-forced coarse matching and without the pose loss
+            (None: the config's ``pretrain_feat_epochs``).
+        checkpoint_dir: folder of the rolling checkpoint ``last.pt`` (None: no checkpoints, no resume).
+        checkpoint_every: steps between checkpoints.
+        max_time: stop (with a checkpoint) after this many seconds; ``fit(resume=True)`` continues.
+        max_steps_per_epoch: use at most this many pairs per epoch (None: all).
+        validation_rre: rotation threshold of the validation recall, degrees.
+        validation_rte: translation threshold of the validation recall, input units (None: 12 voxels).
+        random_state: integer seed of the data order and of every step.
+        verbose: 0 silent, 1 progress bars.
+        on_epoch_end: optional callback ``f(trainer, record)`` after each epoch (rank 0).
+
+    Attributes:
+        state: the :class:`TrainingState` (saved in every checkpoint).
+        stopped_early: True when the last :meth:`fit` stopped on ``max_time``.
+        optimizer: the AdamW optimizer. scheduler: the StepLR schedule (stepped once per epoch).
+
+    Shape:
+        Training pairs: ``source`` (N, 3), ``target`` (M, 3), ``T_target_source`` (4, 4), in the network's
+        unit (its config's ``voxel_size``; :class:`~pcreg.registration.MTPCRRegistrator` rescales for you).
+
+    Raises:
+        ValueError, TypeError: a parameter out of range or of the wrong type (named in the message).
+
+    Examples:
+        >>> import numpy as np, torch
+        >>> from pcreg.data import RegistrationPair
+        >>> from pcreg.geometry import apply_transform, random_transform
+        >>> from pcreg.models import MTPCR, MTPCRConfig
+        >>> pts = np.random.default_rng(0).uniform(0, 30, (1500, 3)) * [1, 1, 0.1]
+        >>> T = random_transform(max_angle=10, max_translation=1, rng=0)
+        >>> pairs = [RegistrationPair(pts, apply_transform(pts, T), T)]
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <torch._C.Generator object at ...>
+        >>> model = MTPCR(MTPCRConfig.preset("cpu-small", max_points=800, num_blocks=1, orders=("z",)))
+        >>> history = Trainer(model, epochs=1, verbose=0).fit(pairs)
+        >>> sorted(history[0])[:3]
+        ['coarse', 'correspondence', 'descriptor']
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        *,
+        epochs: int = 10,
+        lr: float = 1e-4,
+        weight_decay: float = 1e-4,
+        lr_step: int = 5,
+        lr_gamma: float = 0.9,
+        grad_clip: float = 0.5,
+        pretrain_epochs: int | None = None,
+        checkpoint_dir: str | Path | None = None,
+        checkpoint_every: int = 200,
+        max_time: float | None = None,
+        max_steps_per_epoch: int | None = None,
+        validation_rre: float = 15.0,
+        validation_rte: float | None = None,
+        random_state: int = 0,
+        verbose: int = 1,
+        on_epoch_end: Callable[[Trainer, dict[str, float]], None] | None = None,
+    ) -> None:
+        from ..validation import check_scalar
+
+        self.model = model
+        self.config = model.config
+        self.epochs = check_scalar(epochs, "epochs", kind=int, min=0)
+        self.lr = check_scalar(lr, "lr", min=0.0, include_min=False)
+        self.weight_decay = check_scalar(weight_decay, "weight_decay", min=0.0)
+        self.lr_step = check_scalar(lr_step, "lr_step", kind=int, min=1)
+        self.lr_gamma = check_scalar(lr_gamma, "lr_gamma", min=0.0, include_min=False, max=1.0)
+        self.grad_clip = check_scalar(grad_clip, "grad_clip", min=0.0, include_min=False)
+        self.pretrain_epochs = (self.config.pretrain_feat_epochs if pretrain_epochs is None
+                                else check_scalar(pretrain_epochs, "pretrain_epochs", kind=int, min=0))
+        self.checkpoint_dir = None if checkpoint_dir is None else Path(checkpoint_dir)
+        self.checkpoint_every = check_scalar(checkpoint_every, "checkpoint_every", kind=int, min=1)
+        self.max_time = check_scalar(max_time, "max_time", min=0.0, include_min=False, allow_none=True)
+        self.max_steps_per_epoch = check_scalar(max_steps_per_epoch, "max_steps_per_epoch", kind=int, min=1,
+                                                allow_none=True)
+        self.validation_rre = check_scalar(validation_rre, "validation_rre", min=0.0, include_min=False)
+        self.validation_rte = (VALIDATION_RTE_VOXELS * self.config.voxel_size if validation_rte is None
+                               else check_scalar(validation_rte, "validation_rte", min=0.0, include_min=False))
+        self.random_state = check_scalar(random_state, "random_state", kind=int, min=0)
+        self.verbose = verbose
+        self.on_epoch_end = on_epoch_end
+        self.criterion = MTPCRLoss(self.config.loss)
+        self.optimizer = torch.optim.AdamW(model.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=self.lr_step, gamma=self.lr_gamma)
+        self.state = TrainingState()
+        self.stopped_early = False
+
+    # -- checkpoints -------------------------------------------------------------------------------------
+
+    @property
+    def checkpoint_path(self) -> Path | None:
+        """The rolling checkpoint file, or None without ``checkpoint_dir``."""
+        return None if self.checkpoint_dir is None else self.checkpoint_dir / CHECKPOINT_NAME
+
+    def _recipe(self) -> dict[str, Any]:
+        return {"epochs": self.epochs, "lr": self.lr, "weight_decay": self.weight_decay, "lr_step": self.lr_step,
+                "lr_gamma": self.lr_gamma, "grad_clip": self.grad_clip, "pretrain_epochs": self.pretrain_epochs,
+                "random_state": self.random_state, "max_steps_per_epoch": self.max_steps_per_epoch}
+
+    def save(self) -> Path | None:
+        """Write the checkpoint now (rank 0 only); returns its path."""
+        if self.checkpoint_path is None or _distributed()[0] != 0:
+            return None
+        state = {"format": "pcreg-mtpcr-checkpoint-1", "config": self.config.to_dict(), "recipe": self._recipe(),
+                 "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                 "scheduler": self.scheduler.state_dict(), "state": self.state.to_dict()}
+        return save_checkpoint(state, self.checkpoint_path)
+
+    def _resume(self) -> None:
+        path = self.checkpoint_path
+        if path is None:
+            raise ValueError("resume=True needs checkpoint_dir (the folder of the run to continue)")
+        if not path.exists():
+            logger.info("no checkpoint at %s: starting a new run", path)
+            return
+        ckpt = load_checkpoint(path)
+        if ckpt.get("config") != self.config.to_dict():
+            raise ValueError(f"the checkpoint {str(path)!r} was written for another model configuration; "
+                             "use the same config (or another checkpoint_dir)")
+        recipe = dict(ckpt.get("recipe", {}))
+        mine = self._recipe()
+        recipe.pop("epochs", None)
+        mine.pop("epochs", None)
+        if recipe != mine:
+            diff = sorted(k for k in mine if recipe.get(k) != mine[k])
+            raise ValueError(f"the checkpoint {str(path)!r} was written with other training settings ({diff}); "
+                             "resume with the same ones (epochs may grow)")
+        self.model.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        self.state = TrainingState(**ckpt["state"])
+        logger.info("resumed from %s at epoch %d, step %d", path, self.state.epoch, self.state.global_step)
+
+    # -- one step ----------------------------------------------------------------------------------------
+
+    def _prepare(self, pair: Any, step_seed: int) -> tuple[Any, Tensor]:
+        inputs = self.model.preprocess(pair.source, pair.target, random_state=step_seed)
+        T = torch.as_tensor(pair.T_target_source, dtype=torch.float32, device=inputs.target_nodes.device)
+        return inputs, T
+
+    def _step(self, net: nn.Module, train: Sequence[Any], order: np.ndarray, pos: int, teacher: bool) -> dict[str, float]:
+        st = self.state
+        step_seed = _seed(self.random_state, st.global_step)
+        last_error: Exception | None = None
+        for skip in range(_MAX_SKIPS):  # a pair too small for the network: take the next one (all ranks agree)
+            index = int(order[(pos + skip) % len(order)])
+            pair = train[index]
+            if getattr(pair, "T_target_source", None) is None:
+                raise ValueError(f"train[{index}] ({getattr(pair, 'name', '')!r}) has no T_target_source: every "
+                                 "training pair needs its ground-truth pose")
+            try:
+                inputs, T = self._prepare(pair, step_seed)
+                break
+            except ValueError as exc:
+                last_error = exc
+                logger.warning("skipping pair %r: %s", getattr(pair, "name", "?"), exc)
+        else:
+            raise ValueError(f"{_MAX_SKIPS} consecutive training pairs could not be prepared (last error: "
+                             f"{last_error}); check the data scale against voxel_size={self.config.voxel_size}")
+        mask = self.model.teacher_mask(inputs, T) if teacher else None
+        self.model.train()
+        device = inputs.target_nodes.device
+        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+            torch.manual_seed(step_seed)
+            terms = net(inputs, T, mask, not teacher)
+            self.optimizer.zero_grad(set_to_none=True)
+            terms["total"].backward()
+        finite = torch.isfinite(terms["total"].detach()).to(torch.float32)  # on the model's device (nccl needs it)
+        rank, world = _distributed()
+        if world > 1:
+            import torch.distributed as dist
+
+            dist.all_reduce(finite, op=dist.ReduceOp.MIN)
+        if finite.item() > 0:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.grad_clip)
+            self.optimizer.step()
+        else:
+            logger.warning("non-finite loss at step %d: step skipped", st.global_step)
+        return {k: float(v.detach()) for k, v in terms.items()}
+
+    def _out_of_time(self, start: float, world: int) -> bool:
+        """``max_time`` spent; under DDP the ranks agree (one stopping alone would leave the others waiting)."""
+        if self.max_time is None:
+            return False
+        device = next(self.model.parameters()).device  # nccl reduces CUDA tensors only
+        late = torch.tensor(float(time.perf_counter() - start > self.max_time), device=device)
+        if world > 1:
+            import torch.distributed as dist
+
+            dist.all_reduce(late, op=dist.ReduceOp.MAX)
+        return bool(late.item() > 0)
+
+    # -- validation --------------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def validate(self, pairs: Sequence[Any]) -> dict[str, float]:
+        """Registration recall and median errors on ``pairs`` (RRE < ``validation_rre``, RTE < ``validation_rte``).
+
+        A pair the network cannot process counts as a failure (identity pose). Returns
+        ``{"val_recall", "val_rre_median", "val_rte_median"}``.
+        """
+        self.model.eval()
+        rre, rte = [], []
+        for i, pair in enumerate(pairs):
+            try:
+                inputs, _ = self._prepare(pair, _seed(self.random_state, 10**9 + i))
+                T = self.model(inputs).transform.double().cpu().numpy()
+            except ValueError:
+                T = np.eye(4)
+            rre.append(float(rotation_error(T, pair.T_target_source)))
+            rte.append(float(translation_error(T, pair.T_target_source)))
+        rre_a, rte_a = np.asarray(rre), np.asarray(rte)
+        ok = (rre_a < self.validation_rre) & (rte_a < self.validation_rte)
+        return {"val_recall": float(ok.mean()) if len(ok) else float("nan"),
+                "val_rre_median": float(np.median(rre_a)) if len(ok) else float("nan"),
+                "val_rte_median": float(np.median(rte_a)) if len(ok) else float("nan")}
+
+    # -- the loop ----------------------------------------------------------------------------------------
+
+    def fit(self, train: Sequence[Any], validation: Sequence[Any] | None = None, *, resume: bool = False
+            ) -> list[dict[str, float]]:
+        """Train on ``train`` (a sequence of pairs with ground truth); returns the per-epoch history.
+
+        Args:
+            train: :class:`~pcreg.data.RegistrationPair` sequence (``set_epoch(e)`` is called when it has one).
+            validation: pairs for the per-epoch validation recall (rank 0), or None.
+            resume: continue from ``checkpoint_dir/last.pt`` when it exists (a new run when it does not).
+
+        Returns:
+            The history: one dict per finished epoch (mean loss terms and ``total``, ``epoch``, ``steps``,
+            ``lr``, ``seconds``, ``teacher_forced``, and ``val_recall`` / ``val_rre_median`` /
+            ``val_rte_median`` with ``validation``).
+
+        Raises:
+            ValueError: no pairs; a pair without ``T_target_source``; ``resume`` without ``checkpoint_dir``;
+                a checkpoint of another configuration or training recipe; too many unusable pairs in a row.
+        """
+        if len(train) == 0:
+            raise ValueError("train has no pairs")
+        if resume:
+            self._resume()
+        rank, world = _distributed()
+        net: nn.Module = _LossModule(self.model, self.criterion)
+        if world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            net = DistributedDataParallel(net, find_unused_parameters=True)
+        start = time.perf_counter()
+        st = self.state
+        while st.epoch < self.epochs:
+            if hasattr(train, "set_epoch"):
+                train.set_epoch(st.epoch)
+            order = np.random.default_rng(_seed(self.random_state, st.epoch)).permutation(len(train))
+            per_rank = len(order) // world if world > 1 else len(order)
+            if per_rank == 0:
+                raise ValueError(f"{len(train)} training pairs cannot be split over {world} processes")
+            mine = order[: per_rank * world][rank::world] if world > 1 else order
+            if self.max_steps_per_epoch is not None:
+                mine = mine[: self.max_steps_per_epoch]
+            teacher = st.epoch < self.pretrain_epochs
+            bar = None
+            if self.verbose and rank == 0:
+                from tqdm.auto import tqdm
+
+                bar = tqdm(total=len(mine), initial=st.position, desc=f"epoch {st.epoch + 1}/{self.epochs}",
+                           unit="pair", leave=False)
+            t_epoch = time.perf_counter()
+            while st.position < len(mine):
+                terms = self._step(net, train, mine, st.position, teacher)
+                st.position += 1
+                st.global_step += 1
+                for k, v in terms.items():
+                    st.running[k] = st.running.get(k, 0.0) + (v if math.isfinite(v) else 0.0)
+                st.running["_count"] = st.running.get("_count", 0.0) + 1
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{terms['total']:.3f}", teacher=teacher)
+                if st.global_step % self.checkpoint_every == 0:
+                    self.save()
+                if self._out_of_time(start, world):
+                    self.stopped_early = True
+                    self.save()
+                    if bar is not None:
+                        bar.close()
+                    logger.info("max_time reached at epoch %d, step %d: checkpoint written", st.epoch,
+                                st.global_step)
+                    return st.history
+            if bar is not None:
+                bar.close()
+            count = max(st.running.pop("_count", 1.0), 1.0)
+            record = {k: st.running.get(k, 0.0) / count for k in (*LOSS_TERMS, "total")}
+            record.update(epoch=float(st.epoch + 1), steps=float(st.global_step), lr=self.optimizer.param_groups[0]["lr"],
+                          seconds=time.perf_counter() - t_epoch, teacher_forced=float(teacher))
+            if validation is not None and rank == 0:
+                record.update(self.validate(validation))
+            with warnings.catch_warnings():  # a run resumed at an epoch end has not stepped the optimizer yet
+                warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler\.step\(\)`")
+                self.scheduler.step()
+            st.history.append(record)
+            st.epoch += 1
+            st.position = 0
+            st.running = {}
+            if rank == 0 and self.on_epoch_end is not None:
+                self.on_epoch_end(self, record)
+            self.save()
+        return st.history

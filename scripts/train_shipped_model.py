@@ -1,0 +1,124 @@
+"""Train the shipped ``cpu-small`` MT-PCR weights (``pcreg/weights/cpu-small``), resumable in chunks.
+
+Training data (nothing of the held-out benchmark data):
+- ``SyntheticScenes`` (seed 1): indoor-like rooms seen by two virtual depth cameras, metres, 2.5 cm voxels;
+- ``ScanPairs`` (seed 2) cut from the real scans bunny, dragon, kitten, hippo1, autzen and lion of
+  ``/work/shared/data`` (each centred and scaled to a bounding-box diagonal of 1, voxel 1/80).
+Held out: the bundled LiDAR pair, the scans armadillo and building, and the synthetic seeds used by
+``benchmarks/bench_accuracy.py``. Rotations up to ``--max-rotation`` degrees, overlaps 10-90 %.
+
+Each run trains for at most ``--hours`` and checkpoints (atomically) into ``--run``; run the same command
+again to continue exactly where it stopped. ``--export`` writes the current weights as a Registrator
+folder (config.json + weights.pt) plus ``training_log.json``.
+
+    .venv/bin/python scripts/train_shipped_model.py --run runs/cpu-small --hours 1.4
+    .venv/bin/python scripts/train_shipped_model.py --run runs/cpu-small --export pcreg/weights/cpu-small
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("NUMBA_THREADING_LAYER", "omp")
+
+import numpy as np
+
+DATA = Path(os.environ.get("PCREG_DATA", "/work/shared/data"))
+TRAIN_SCANS = {
+    "bunny": "objects/StanfordBunny.ply",
+    "dragon": "objects/ChineseDragon-10kv.off",
+    "kitten": "objects/kitten.xyz",
+    "hippo": "objects/hippo1.ply",
+    "autzen": "outdoor/autzen_trim_xyz.npy",
+    "lion": "outdoor/lion_takanawa_xyz.npy",
+}
+SCAN_VOXEL = 1.0 / 80.0  # registration voxel of a diagonal-1 scan (as benchmarks/bench_classical.py)
+RECIPE = dict(epochs=12, lr=3e-4, weight_decay=1e-4, lr_step=2, lr_gamma=0.8, grad_clip=0.5, pretrain_epochs=1,
+              checkpoint_every=100, random_state=0)
+
+
+def load_scan(path: Path) -> np.ndarray:
+    from pcreg.io import read_points
+
+    pts = np.asarray(read_points(path), dtype=np.float64)
+    pts = pts - (pts.min(axis=0) + pts.max(axis=0)) / 2
+    return np.ascontiguousarray(pts / np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
+
+
+class Concat:
+    """Pairs of several datasets one after the other."""
+
+    def __init__(self, *parts):
+        self.parts = parts
+        self.offsets = np.cumsum([0] + [len(p) for p in parts])
+
+    def __len__(self):
+        return int(self.offsets[-1])
+
+    def __getitem__(self, i):
+        k = int(np.searchsorted(self.offsets, i, side="right") - 1)
+        return self.parts[k][i - int(self.offsets[k])]
+
+
+def training_data(num_synthetic: int, num_scan: int, max_rotation: float):
+    from pcreg.data import ScanPairs, SyntheticScenes
+
+    synthetic = SyntheticScenes(num_synthetic, overlap_range=(0.1, 0.9), max_rotation=max_rotation, random_state=1)
+    scans = {name: load_scan(DATA / rel) for name, rel in TRAIN_SCANS.items()}
+    scan_pairs = ScanPairs(scans, num_pairs=num_scan, overlap_range=(0.1, 0.9), voxel_size=SCAN_VOXEL,
+                           max_rotation=max_rotation, random_state=2)
+    validation = SyntheticScenes(24, overlap_range=(0.3, 0.9), max_rotation=max_rotation, random_state=11)
+    return Concat(synthetic, scan_pairs), validation
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", type=Path, default=Path("runs/cpu-small"), help="checkpoint folder")
+    ap.add_argument("--hours", type=float, default=2.0, help="stop (with a checkpoint) after this long")
+    ap.add_argument("--num-synthetic", type=int, default=384)
+    ap.add_argument("--num-scan", type=int, default=384)
+    ap.add_argument("--max-rotation", type=float, default=60.0)
+    ap.add_argument("--export", type=Path, default=None, help="write the current weights there and exit")
+    ap.add_argument("--threads", type=int, default=None)
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from pcreg.registration import MTPCRRegistrator
+    from pcreg.training import CHECKPOINT_NAME, load_checkpoint
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    reg = MTPCRRegistrator("cpu-small", checkpoint_dir=args.run, max_time=args.hours * 3600, verbose=1, **RECIPE)
+    if args.export is not None:
+        reg = MTPCRRegistrator("cpu-small", verbose=0, **RECIPE)  # no run-specific paths in the shipped config
+        ckpt = load_checkpoint(args.run / CHECKPOINT_NAME)
+        model = reg._new_model()
+        model.load_state_dict(ckpt["model"])
+        reg.model_ = model.eval()
+        reg.history_ = ckpt["state"]["history"]
+        reg.save(args.export)
+        log = {"command": "python scripts/train_shipped_model.py " + " ".join(sys.argv[1:] if argv is None else argv),
+               "recipe": RECIPE, "state": {k: ckpt["state"][k] for k in ("epoch", "position", "global_step")},
+               "history": ckpt["state"]["history"], "data": {"synthetic": args.num_synthetic, "scan": args.num_scan,
+                                                             "max_rotation": args.max_rotation,
+                                                             "scans": sorted(TRAIN_SCANS)}}
+        (args.export / "training_log.json").write_text(json.dumps(log, indent=1) + "\n")
+        print(f"exported epoch {ckpt['state']['epoch']} step {ckpt['state']['global_step']} to {args.export}")
+        return 0
+    train, validation = training_data(args.num_synthetic, args.num_scan, args.max_rotation)
+    t0 = time.time()
+    reg.fit(train, validation=validation, resume=True)
+    for rec in reg.history_:
+        print(json.dumps({k: round(v, 4) for k, v in rec.items()}))
+    print(f"stopped early: {reg.stopped_early_}; {time.time() - t0:.0f} s this run")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,215 @@
+"""MTPCRRegistrator: the estimator contract, persistence, unit scaling, (unsupervised) training at toy scale."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pcreg.exceptions import NotFittedError
+from pcreg.registration import MTPCRRegistrator, load
+from pcreg.registration.learned import PRETRAINED, WEIGHTS_NAME, _weights_folder
+
+# Same toy network as tests/training/_toy.py: a thin KPConv-FPN, 400 points, one coarse block.
+TOY_BACKBONE = dict(num_stages=4, input_dim=1, init_dim=8, output_dim=16, kernel_size=15, group_norm=4,
+                    voxel_size=0.3, radius_multiplier=3.0, sigma_multiplier=2.0, neighbor_limits=[10, 10, 10, 10])
+TOY_CONFIG = {"preset": "cpu-small", "max_points": 400, "num_blocks": 1, "orders": ["z"], "backbone": TOY_BACKBONE}
+VOXEL = 0.025
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # busy shared cores: several threads oversubscribe them
+    yield
+    torch.set_num_threads(before)
+
+
+def toy(**params) -> MTPCRRegistrator:
+    kw = dict(config=TOY_CONFIG, voxel_size=VOXEL, epochs=1, lr=1e-3, device="cpu", verbose=0, random_state=0)
+    kw.update(params)
+    return MTPCRRegistrator(**kw)
+
+
+def weights_of(reg) -> dict:
+    return {k: v.detach().clone() for k, v in reg.model_.state_dict().items()}
+
+
+def same_weights(a: dict, b: dict) -> bool:
+    import torch
+
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.fixture(scope="module")
+def pairs():
+    from pcreg.data import SyntheticScenes
+
+    scenes = SyntheticScenes(3, voxel_size=VOXEL, max_rotation=30.0, image_size=(64, 48), random_state=0)
+    return [scenes[i] for i in range(3)]
+
+
+@pytest.fixture(scope="module")
+def fitted(pairs):
+    import torch
+
+    torch.set_num_threads(1)
+    return toy(max_steps_per_epoch=2, pretrain_epochs=0).fit(pairs)
+
+
+@pytest.fixture(scope="module")
+def saved(fitted, tmp_path_factory):
+    return fitted.save(tmp_path_factory.mktemp("reg") / "mtpcr")
+
+
+def test_clone_and_params():
+    from sklearn.base import clone
+
+    reg = toy(epochs=3)
+    params = reg.get_params()
+    assert params["epochs"] == 3 and params["config"] == TOY_CONFIG and params["voxel_size"] == VOXEL
+    twin = clone(reg)
+    assert twin is not reg and twin.get_params() == params
+    assert twin.set_params(lr=2e-4, max_time=5.0) is twin and twin.lr == 2e-4 and reg.lr == 1e-3
+    with pytest.raises(ValueError, match="invalid parameter 'nope'"):
+        reg.set_params(nope=1)
+    assert "epochs=3" in repr(reg)
+
+
+def test_unfitted_raises(pairs, tmp_path):
+    reg = toy()
+    with pytest.raises(NotFittedError):
+        reg.predict(pairs[0].source, pairs[0].target)
+    with pytest.raises(NotFittedError):
+        reg.save(tmp_path / "x")
+    assert not (tmp_path / "x").exists()
+
+
+def test_fit_then_predict(fitted, pairs):
+    assert len(fitted.history_) == 1 and fitted.history_[0]["steps"] == 2.0
+    assert not fitted.model_.training
+    p = pairs[0]
+    result = fitted.register(p.source, p.target)
+    T = result.transformation
+    assert T.shape == (4, 4) and T.dtype == np.float64
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5)
+    assert 0.0 <= result.fitness <= 1.0 and {"preprocess", "network", "total"} <= set(result.info["timings"])
+    kc = result.info["keypoint_correspondences"]
+    assert kc["source"].shape == kc["target"].shape and kc["weights"].shape == (len(kc["source"]),)
+    assert fitted.predict_many(pairs[:2]).shape == (2, 4, 4)
+    np.testing.assert_array_equal(fitted.predict(p.source, p.target), T)  # deterministic
+
+
+def test_clone_of_fitted_is_unfitted(fitted):
+    from sklearn.base import clone
+
+    with pytest.raises(NotFittedError):
+        clone(fitted).predict(np.zeros((50, 3)), np.zeros((50, 3)))
+
+
+def test_save_load_round_trip(fitted, saved, pairs):
+    assert (saved / WEIGHTS_NAME).is_file() and (saved / "config.json").is_file()
+    back = load(saved)
+    assert isinstance(back, MTPCRRegistrator) and back.get_params() == fitted.get_params()
+    assert same_weights(weights_of(back), weights_of(fitted))
+    p = pairs[1]
+    np.testing.assert_array_equal(back.predict(p.source, p.target), fitted.predict(p.source, p.target))
+    assert isinstance(MTPCRRegistrator.load(saved), MTPCRRegistrator)
+
+
+@pytest.mark.parametrize("where", ["folder", "file"])
+def test_fit_with_weights_and_no_data_just_loads(fitted, saved, where):
+    reg = toy(weights=saved if where == "folder" else saved / WEIGHTS_NAME)
+    assert reg.fit() is reg and reg.history_ == []
+    assert same_weights(weights_of(reg), weights_of(fitted))
+
+
+def test_fit_needs_data_or_weights(tmp_path):
+    with pytest.raises(ValueError, match="fit\\(\\) needs training pairs, or weights="):
+        toy().fit()
+    with pytest.raises(FileNotFoundError, match="not found"):
+        toy(weights=tmp_path / "missing.pt").fit()
+    with pytest.raises(TypeError, match="weights must be a path"):
+        toy(weights=3).fit()
+    with pytest.raises(ValueError, match="pairs is empty"):
+        toy().fit([])
+
+
+def test_weights_of_another_config_raise(saved):
+    other = dict(TOY_CONFIG, coarse_dim=32)
+    with pytest.raises(ValueError, match="do not fit config"):
+        toy(config=other, weights=saved).fit()
+
+
+def test_from_pretrained_unknown_name():
+    with pytest.raises(ValueError, match="unknown pretrained model 'nope'"):
+        MTPCRRegistrator.from_pretrained("nope")
+
+
+def test_from_pretrained_shipped(lidar_pair):
+    folder = _weights_folder() / PRETRAINED["cpu-small"]
+    if not (folder / WEIGHTS_NAME).is_file():
+        with pytest.raises(FileNotFoundError, match="not installed"):
+            MTPCRRegistrator.from_pretrained("cpu-small")
+        pytest.skip("the shipped cpu-small weights are not in pcreg/weights yet")
+    from sklearn.base import clone
+
+    reg = MTPCRRegistrator.from_pretrained("cpu-small", verbose=0, device="cpu")
+    assert reg.verbose == 0 and reg.weights == "cpu-small" and reg.config == "cpu-small"
+    assert next(reg.model_.parameters()).device.type == "cpu"
+    assert reg.predict(lidar_pair.source, lidar_pair.target).shape == (4, 4)
+    assert same_weights(weights_of(clone(reg).fit()), weights_of(reg))  # the clone reloads the shipped weights
+
+
+def test_fit_unsupervised_changes_weights(saved, fitted, pairs):
+    reg = toy(weights=saved, pretrain_epochs=0)
+    assert reg.fit_unsupervised([pairs[0].target, pairs[1].target], num_pairs=1) is reg
+    assert len(reg.history_) == 1 and reg.history_[0]["steps"] == 1.0
+    assert not same_weights(weights_of(reg), weights_of(fitted))
+    assert reg.predict(pairs[2].source, pairs[2].target).shape == (4, 4)
+
+
+@pytest.mark.parametrize("param, value, exc", [
+    ("device", "tpu", ValueError), ("device", 0, ValueError), ("augmentation", "strong", ValueError),
+    ("voxel_size", -1.0, ValueError), ("voxel_size", "2cm", TypeError), ("epochs", -2, ValueError),
+    ("random_state", -1, ValueError), ("config", "tiny", ValueError), ("config", 3, TypeError),
+])
+def test_bad_params_name_themselves(pairs, param, value, exc):
+    reg = toy(**{param: value})
+    match = "preset" if param == "config" and exc is ValueError else param
+    with pytest.raises(exc, match=match):
+        reg.fit(pairs)
+
+
+def test_cuda_device_without_cuda(pairs):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("CUDA is available here")
+    with pytest.raises(ValueError, match="device='cuda' but CUDA is not available"):
+        toy(device="cuda").fit(pairs)
+
+
+def test_voxel_size_scales_the_units(saved, pairs):
+    """Data scaled by 10 with voxel_size scaled by 10: same rotation, 10x translation."""
+    p = pairs[2]
+    reg = load(saved)
+    T = reg.predict(p.source, p.target)
+    reg10 = load(saved).set_params(voxel_size=10 * VOXEL)
+    T10 = reg10.predict(10 * p.source, 10 * p.target)
+    np.testing.assert_allclose(T10[:3, :3], T[:3, :3], atol=1e-5)
+    np.testing.assert_allclose(T10[:3, 3], 10 * T[:3, 3], atol=1e-4)
+
+
+def test_path_parameters_are_saved_as_strings(saved, tmp_path):
+    reg = toy(weights=saved, checkpoint_dir=tmp_path / "run").fit()
+    back = load(reg.save(tmp_path / "copy"))
+    assert back.weights == str(saved) and back.checkpoint_dir == str(tmp_path / "run")
+    assert reg.weights == saved  # the estimator's own parameters are untouched
+
+
+def test_unreadable_weights_file(tmp_path):
+    (tmp_path / "junk.pt").write_bytes(b"not torch")
+    with pytest.raises(ValueError, match="not a readable weights file"):
+        toy(weights=tmp_path / "junk.pt").fit()

@@ -1,0 +1,171 @@
+"""The training loop: exact resume, checkpoints, teacher forcing, determinism, parameter checks (toy scale)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pcreg.training import CHECKPOINT_NAME, Trainer, load_checkpoint
+from pcreg.training import loop as loop_mod
+
+from ._toy import flat_weights, toy_config, toy_model
+
+RECIPE = dict(epochs=2, pretrain_epochs=1, lr=1e-3, verbose=0, random_state=3)
+
+
+def _same_state(a, b) -> bool:
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def _without_seconds(history):
+    return [{k: v for k, v in h.items() if k != "seconds"} for h in history]
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_resume_is_exact(toy_pairs, tmp_path, monkeypatch):
+    # 2 epochs of 3 steps, uninterrupted
+    full = toy_model(0)
+    ref = Trainer(full, checkpoint_dir=tmp_path / "a", **RECIPE)
+    ref_history = ref.fit(toy_pairs)
+    assert ref.state.global_step == 6 and len(ref_history) == 2
+
+    # the same run killed after the checkpoint of step 4 (inside epoch 2) ...
+    orig_step = Trainer._step
+
+    def dying_step(self, *args):
+        if self.state.global_step == 4:
+            raise _Killed
+        return orig_step(self, *args)
+
+    monkeypatch.setattr(Trainer, "_step", dying_step)
+    with pytest.raises(_Killed):
+        Trainer(toy_model(0), checkpoint_dir=tmp_path / "b", checkpoint_every=4, **RECIPE).fit(toy_pairs)
+    monkeypatch.undo()
+    saved = load_checkpoint(tmp_path / "b" / CHECKPOINT_NAME)["state"]
+    assert (saved["epoch"], saved["position"], saved["global_step"]) == (1, 1, 4)
+
+    # ... continued in a "new process" (fresh model) for one step with a tiny max_time, then to the end
+    chunk = Trainer(toy_model(123), checkpoint_dir=tmp_path / "b", max_time=1e-9, **RECIPE)
+    chunk.fit(toy_pairs, resume=True)
+    assert chunk.stopped_early and chunk.state.global_step == 5
+    model = toy_model(456)
+    last = Trainer(model, checkpoint_dir=tmp_path / "b", **RECIPE)
+    history = last.fit(toy_pairs, resume=True)
+    assert not last.stopped_early and last.state.global_step == 6
+    assert _same_state(model, full)
+    assert _without_seconds(history) == _without_seconds(ref_history)
+    # a finished run resumes to itself
+    again = Trainer(toy_model(7), checkpoint_dir=tmp_path / "b", **RECIPE)
+    assert _without_seconds(again.fit(toy_pairs, resume=True)) == _without_seconds(ref_history)
+    assert _same_state(again.model, full)
+
+
+@pytest.fixture(scope="module")
+def one_step_run(tmp_path_factory, toy_pairs):
+    folder = tmp_path_factory.mktemp("run")
+    torch.set_num_threads(1)
+    trainer = Trainer(toy_model(0), epochs=1, max_steps_per_epoch=1, checkpoint_dir=folder, verbose=0)
+    trainer.fit(toy_pairs)
+    return folder
+
+
+def test_checkpoint_content(one_step_run):
+    ckpt = load_checkpoint(one_step_run / CHECKPOINT_NAME)
+    assert ckpt["format"] == "pcreg-mtpcr-checkpoint-1"
+    assert ckpt["config"] == toy_config().to_dict()
+    assert ckpt["state"]["global_step"] == 1 and len(ckpt["state"]["history"]) == 1
+    assert sorted(p.name for p in one_step_run.iterdir()) == [CHECKPOINT_NAME]
+
+
+def test_resume_with_other_config_raises(one_step_run, toy_pairs):
+    other = toy_model(0, toy_config().replace(coarse_dim=32))
+    trainer = Trainer(other, epochs=1, max_steps_per_epoch=1, checkpoint_dir=one_step_run, verbose=0)
+    with pytest.raises(ValueError, match="another model configuration"):
+        trainer.fit(toy_pairs, resume=True)
+
+
+def test_resume_with_other_recipe_raises(one_step_run, toy_pairs):
+    trainer = Trainer(toy_model(0), epochs=1, max_steps_per_epoch=1, lr=5e-4, checkpoint_dir=one_step_run, verbose=0)
+    with pytest.raises(ValueError, match=r"other training settings \(\['lr'\]\)"):
+        trainer.fit(toy_pairs, resume=True)
+
+
+def test_resume_needs_checkpoint_dir(toy_pairs):
+    with pytest.raises(ValueError, match="resume=True needs checkpoint_dir"):
+        Trainer(toy_model(0), epochs=1, verbose=0).fit(toy_pairs, resume=True)
+
+
+def test_resume_without_checkpoint_starts_fresh(toy_pairs, tmp_path):
+    trainer = Trainer(toy_model(0), epochs=1, max_steps_per_epoch=1, checkpoint_dir=tmp_path / "new", verbose=0)
+    history = trainer.fit(toy_pairs, resume=True)
+    assert len(history) == 1 and trainer.state.global_step == 1
+    assert (tmp_path / "new" / CHECKPOINT_NAME).is_file()
+
+
+def test_teacher_forcing_then_pose(toy_pairs, monkeypatch):
+    model = toy_model(0)
+    trainer = Trainer(model, epochs=2, pretrain_epochs=1, max_steps_per_epoch=1, verbose=0)
+    seen = []
+    forward, criterion_forward = model.forward, trainer.criterion.forward
+    masks = []
+
+    def spy_forward(inputs, *, coarse_mask=None):
+        out = forward(inputs, coarse_mask=coarse_mask)
+        masks.append((coarse_mask, out.coarse_correspondences))
+        return out
+
+    def spy_criterion(output, T, *, pose=True):
+        terms = criterion_forward(output, T, pose=pose)
+        seen.append((pose, float(terms["pose"].detach())))
+        return terms
+
+    monkeypatch.setattr(model, "forward", spy_forward)
+    monkeypatch.setattr(trainer.criterion, "forward", spy_criterion)
+    history = trainer.fit(toy_pairs)
+
+    (mask0, corr0), (mask1, _) = masks
+    assert mask0 is not None and mask0.dtype == torch.bool and mask1 is None
+    assert len(corr0) > 0 and bool(mask0[corr0[:, 0], corr0[:, 1]].all())
+    assert seen[0] == (False, 0.0) and seen[1][0] is True and seen[1][1] > 0
+    assert history[0]["pose"] == 0.0 and history[0]["teacher_forced"] == 1.0
+    assert history[1]["pose"] > 0.0 and history[1]["teacher_forced"] == 0.0
+
+
+def test_same_random_state_same_weights(toy_pairs):
+    a, b = toy_model(0), toy_model(0)
+    start = flat_weights(a)
+    for m in (a, b):
+        Trainer(m, epochs=1, max_steps_per_epoch=2, pretrain_epochs=0, lr=1e-3, random_state=5, verbose=0).fit(toy_pairs)
+    assert _same_state(a, b)
+    assert not np.array_equal(flat_weights(a), start)
+
+
+def test_data_order_depends_on_random_state_and_epoch():
+    orders = [np.random.default_rng(loop_mod._seed(rs, e)).permutation(10) for rs, e in ((0, 0), (0, 1), (1, 0))]
+    assert not np.array_equal(orders[0], orders[1]) and not np.array_equal(orders[0], orders[2])
+
+
+@pytest.mark.parametrize("param, value, exc", [
+    ("epochs", -1, ValueError), ("lr", 0.0, ValueError), ("lr_gamma", 1.5, ValueError), ("grad_clip", 0, ValueError),
+    ("checkpoint_every", 0, ValueError), ("max_time", -1.0, ValueError), ("random_state", 1.5, TypeError),
+    ("pretrain_epochs", "1", TypeError),
+])
+def test_bad_parameters_name_themselves(param, value, exc):
+    with pytest.raises(exc, match=param):
+        Trainer(toy_model(0), **{param: value})
+
+
+def test_bad_training_data(toy_pairs):
+    from pcreg.data import RegistrationPair
+
+    trainer = Trainer(toy_model(0), epochs=1, verbose=0)
+    with pytest.raises(ValueError, match="train has no pairs"):
+        trainer.fit([])
+    p = toy_pairs[0]
+    with pytest.raises(ValueError, match="no T_target_source"):
+        trainer.fit([RegistrationPair(p.source, p.target, None)])
