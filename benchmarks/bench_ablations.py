@@ -15,7 +15,7 @@ Recipe, the same for every configuration: shared overrides ``max_points=1500``, 
 :class:`pcreg.registration.learned.MTPCRRegistrator` with ``voxel_size=0.025``, ``--steps`` optimizer
 steps (batch of one pair) split into ``--epochs`` epochs of ``steps / epochs`` pairs
 (``max_steps_per_epoch``), the first epoch teacher-forced without the pose loss (``pretrain_epochs=1``),
-Adam lr 3e-4, weight decay 1e-4, lr x 0.8 every 2 epochs, gradient clip 0.5, ``random_state=0`` (same
+AdamW lr 3e-4, weight decay 1e-4, lr x 0.8 every 2 epochs, gradient clip 0.5, ``random_state=0`` (same
 initial seed, same pair order). Training pairs: the first ``steps / epochs`` pairs of
 ``SyntheticScenes(random_state=21, overlap_range=(0.3, 0.9), max_rotation=30)`` (indoor rooms seen by two
 virtual depth cameras, metres, 2.5 cm voxels), rendered once and shared; each epoch visits them in a
@@ -194,7 +194,7 @@ def main(argv=None) -> int:
     sizes = np.array([[len(p.source), len(p.target)] for p in train + test])
     body = [
         f"Each configuration trained from scratch with the same recipe and data: {steps} steps (one pair "
-        f"each) in {epochs} epochs of {per_epoch} pairs, the first teacher-forced; Adam lr {RECIPE['lr']}, "
+        f"each) in {epochs} epochs of {per_epoch} pairs, the first teacher-forced; AdamW lr {RECIPE['lr']}, "
         f"weight decay {RECIPE['weight_decay']}, lr x {RECIPE['lr_gamma']} every {RECIPE['lr_step']} epochs, "
         f"gradient clip {RECIPE['grad_clip']}, seed {RECIPE['random_state']}; the `cpu-small` preset with "
         f"max_points {base['max_points']}, {base['num_blocks']} coarse blocks, "

@@ -76,6 +76,29 @@ def training_data(num_synthetic: int, num_scan: int, max_rotation: float):
     return Concat(synthetic, scan_pairs), validation
 
 
+def write_curve(log: dict, args) -> None:
+    """docs/benchmarks/training.md: the recipe and the per-epoch curve of the exported weights."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from _common import markdown_table, write_report
+
+    rows = [[int(h["epoch"]), int(h["steps"]), "yes" if h["teacher_forced"] else "no", f"{h['lr']:.2e}",
+             f"{h['total']:.2f}", f"{h['coarse']:.2f}", f"{h['descriptor']:.2f}", f"{h['pose']:.2f}",
+             f"{h.get('val_recall', float('nan')):.1%}", f"{h.get('val_rre_median', float('nan')):.1f}",
+             f"{h['seconds'] / 60:.1f}"] for h in log["history"]]
+    table = markdown_table(["epoch", "steps", "teacher forced", "lr", "loss", "coarse", "descriptor", "pose",
+                            "val. recall", "val. median RRE (deg)", "minutes"], rows)
+    st = log["state"]
+    partial = f" + {st['position']} pairs" if st["position"] else ""
+    body = (f"Shipped `cpu-small` weights: {st['global_step']} steps ({st['epoch']} full epochs{partial}) "
+            f"on {args.num_synthetic} SyntheticScenes pairs + {args.num_scan} ScanPairs pairs per epoch (scans "
+            f"{', '.join(sorted(TRAIN_SCANS))}; rotations up to {args.max_rotation:g} deg, overlap 10-90 %), "
+            f"recipe {json.dumps(RECIPE)}. Validation: 24 held-out synthetic pairs (seed 11), RRE < 15 deg and "
+            f"RTE < 12 voxels. Trained in chunks with `--hours`, resumed exactly from `runs/cpu-small/last.pt`.\n\n"
+            f"{table}\n")
+    write_report("training", "Training curve of the shipped cpu-small weights",
+                 "python scripts/train_shipped_model.py --run runs/cpu-small --hours H  (then --export)", body)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", type=Path, default=Path("runs/cpu-small"), help="checkpoint folder")
@@ -96,7 +119,10 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     reg = MTPCRRegistrator("cpu-small", checkpoint_dir=args.run, max_time=args.hours * 3600, verbose=1, **RECIPE)
     if args.export is not None:
-        reg = MTPCRRegistrator("cpu-small", verbose=0, **RECIPE)  # no run-specific paths in the shipped config
+        from pcreg.models import MTPCRConfig
+
+        # the full configuration (not the preset's name, which may change) and no run-specific paths
+        reg = MTPCRRegistrator(MTPCRConfig.preset("cpu-small").to_dict(), verbose=0, **RECIPE)
         ckpt = load_checkpoint(args.run / CHECKPOINT_NAME)
         model = reg._new_model()
         model.load_state_dict(ckpt["model"])
@@ -109,6 +135,7 @@ def main(argv=None) -> int:
                                                              "max_rotation": args.max_rotation,
                                                              "scans": sorted(TRAIN_SCANS)}}
         (args.export / "training_log.json").write_text(json.dumps(log, indent=1) + "\n")
+        write_curve(log, args)
         print(f"exported epoch {ckpt['state']['epoch']} step {ckpt['state']['global_step']} to {args.export}")
         return 0
     train, validation = training_data(args.num_synthetic, args.num_scan, args.max_rotation)

@@ -156,7 +156,10 @@ def test_from_pretrained_shipped(lidar_pair):
     from sklearn.base import clone
 
     reg = MTPCRRegistrator.from_pretrained("cpu-small", verbose=0, device="cpu")
-    assert reg.verbose == 0 and reg.weights == "cpu-small" and reg.config == "cpu-small"
+    from pcreg.models import MTPCRConfig
+
+    assert reg.verbose == 0 and reg.weights == "cpu-small"
+    assert reg._model_config() == MTPCRConfig.preset("cpu-small")  # shipped with the full configuration
     assert next(reg.model_.parameters()).device.type == "cpu"
     assert reg.predict(lidar_pair.source, lidar_pair.target).shape == (4, 4)
     assert same_weights(weights_of(clone(reg).fit()), weights_of(reg))  # the clone reloads the shipped weights
