@@ -40,12 +40,13 @@ def _errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     return float(rotation_error(T, T_gt)), float(translation_error(T, T_gt))
 
 
-def _run(label: str, registrator, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, stages):
+def _run(label: str, registrator, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, stages,
+         description: str | None = None):
     _warm_up(source, target, registrator)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         result = registrator.register(source, target)
-    print(f"\n{label}: {registrator!r}")
+    print(f"\n{label}: {description or repr(registrator)}")
     print(f"  {'stage':24s} {'RRE (deg)':>10s} {'RTE (m)':>9s}")
     for name, T in stages(result):
         rre, rte = _errors(T, T_gt)
@@ -81,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     learned, learned_ok = _run(
         "MT-PCR (shipped cpu-small weights) + ICP", mtpcr, source, pair.target, T_gt,
         lambda r: (("initial (identity)", np.eye(4)), ("MT-PCR", r.info["steps"]["mtpcr"].transformation),
-                   ("+ ICP refinement", r.transformation)))
+                   ("+ ICP refinement", r.transformation)),
+        description=f"MTPCRRegistrator.from_pretrained('cpu-small'), then ICPRegistrator(voxel_size={VOXEL})")
     classical, classical_ok = _run(
         "classical FPFH + RANSAC + ICP", FPFHRansacRegistrator(voxel_size=VOXEL, random_state=0), source,
         pair.target, T_gt,
