@@ -278,12 +278,13 @@ class MTPCRRegistrator(BaseRegistrator):
 
     # -- training --------------------------------------------------------------------------------------------
 
-    def _training_pairs(self, pairs: Sequence[Any]) -> Sequence[Any]:
+    def _training_pairs(self, pairs: Sequence[Any], *, augment: bool = True) -> Sequence[Any]:
+        """``pairs`` in the network's units, augmented (training) or not (validation)."""
         from ..data import AUGMENTATION_PRESETS, AugmentedPairs
 
         cfg = self._model_config()
         data_voxel = cfg.voxel_size if self.voxel_size is None else float(self.voxel_size)
-        if self.augmentation is not None:
+        if augment and self.augmentation is not None:
             pairs = AugmentedPairs(pairs, AUGMENTATION_PRESETS[self.augmentation], random_state=self.random_state)
         return _ScaledPairs(pairs, cfg.voxel_size, data_voxel)
 
@@ -330,16 +331,11 @@ class MTPCRRegistrator(BaseRegistrator):
         if self.weights is not None:
             self._load_weights(model)
         trainer = self._trainer(model)
-        val = None if validation is None else self._training_pairs_plain(validation)
+        val = None if validation is None else self._training_pairs(validation, augment=False)
         self.history_ = trainer.fit(self._training_pairs(pairs), val, resume=resume)
         self.stopped_early_ = trainer.stopped_early
         self.model_ = model.eval()
         return self
-
-    def _training_pairs_plain(self, pairs: Sequence[Any]) -> Sequence[Any]:
-        cfg = self._model_config()
-        data_voxel = cfg.voxel_size if self.voxel_size is None else float(self.voxel_size)
-        return _ScaledPairs(pairs, cfg.voxel_size, data_voxel)
 
     def fit_unsupervised(self, clouds: Any, *, num_pairs: int = 64, overlap_range: tuple[float, float] = (0.3, 0.9),
                          resume: bool = False) -> MTPCRRegistrator:
@@ -408,7 +404,9 @@ class MTPCRRegistrator(BaseRegistrator):
                                        "target": to_np(out.target_nodes[out.coarse_correspondences[:, 0]])},
             **out.info,
         }
-        fitness, rmse = _fitness(source, target, T, 2.0 * (self.voxel_size or model.config.voxel_size))
+        from .classical import _evaluate
+
+        fitness, rmse, _ = _evaluate(source, target, T, 2.0 * (self.voxel_size or model.config.voxel_size))
         if not out.converged:
             warnings.warn("MT-PCR found too few or degenerate correspondences; the pose is unreliable",
                           ConvergenceWarning, stacklevel=3)
@@ -455,15 +453,6 @@ class MTPCRRegistrator(BaseRegistrator):
             self.weights = previous
         self.model_ = model.eval()
         self.history_ = []
-
-
-def _fitness(source: np.ndarray, target: np.ndarray, T: np.ndarray, radius: float) -> tuple[float, float]:
-    from ..ops import KDTree
-
-    moved = source @ T[:3, :3].T + T[:3, 3]
-    d = KDTree(target).knn(moved, 1).distances[:, 0]
-    inl = d < radius
-    return float(inl.mean()), float(np.sqrt((d[inl] ** 2).mean())) if inl.any() else float("inf")
 
 
 def _weights_folder() -> Path:
