@@ -63,10 +63,14 @@ class LossConfig:
         descriptor_weight: Weight of ``L_desc``.
         correspondence_weight: Weight of ``L_corr``.
         inlier_weight: Weight of the inlier BCE.
-        translation_weight: ``w_t`` of :func:`~pcreg.losses.pose_loss` (the pose term has weight 1 in the total).
+        translation_weight: ``w_t`` of :func:`~pcreg.losses.pose_loss`.
         rotation_weight: ``w_R`` of the pose loss.
         translation_cap: Translation error cap in metres.
         rotation_cap: Rotation (Frobenius) error cap.
+        pose_weight: Weight of the whole pose term in the total (CAST: 1). Its gradient, back through the
+            weighted SVDs, is about 100x the matching terms' on a young model (median gradient norm 317 vs
+            2-4 measured on the cpu-small model after 4608 steps), so under gradient clipping it sets the
+            direction of every step; ``"cpu-small"`` uses 0.01 to let the matching heads learn.
         eps: Stabiliser inside the logs.
 
     Raises:
@@ -95,6 +99,7 @@ class LossConfig:
     rotation_weight: float = 20.0
     translation_cap: float = 2.0
     rotation_cap: float = 1.0
+    pose_weight: float = 1.0
     eps: float = 1e-8
 
     def __post_init__(self) -> None:
@@ -104,7 +109,7 @@ class LossConfig:
                 "positive_radius": pos, "negative_radius": pos, "detection_weight": nonneg, "spot_weight": nonneg,
                 "coarse_weight": nonneg, "descriptor_weight": nonneg, "correspondence_weight": nonneg,
                 "inlier_weight": nonneg, "translation_weight": nonneg, "rotation_weight": nonneg,
-                "translation_cap": pos, "rotation_cap": pos, "eps": nonneg}
+                "translation_cap": pos, "rotation_cap": pos, "pose_weight": nonneg, "eps": nonneg}
         for name, rng in spec.items():
             object.__setattr__(self, name, check_scalar(getattr(self, name), f"LossConfig.{name}", **rng))
         _check_radii(self.positive_radius, self.negative_radius)
@@ -150,10 +155,11 @@ _KITTI = LossConfig(sigma_r=1.2, positive_overlap=0.2, positive_radius=0.45, neg
 LOSS_PRESETS: Mapping[str, LossConfig] = {
     "3dmatch": LossConfig(),
     "kitti": _KITTI,
-    "cpu-small": dataclasses.replace(_KITTI, use_overlap_head=True),
+    "cpu-small": dataclasses.replace(_KITTI, use_overlap_head=True, pose_weight=0.01),
 }
 """CAST's loss settings: ``"3dmatch"`` (indoor) and ``"kitti"`` (outdoor); ``"cpu-small"`` uses KITTI's numbers
-with the overlap-head term on (the ``"cpu-small"`` network has the head)."""
+with the overlap-head term on (the ``"cpu-small"`` network has the head) and the pose term weighted 0.01 (see
+``LossConfig.pose_weight``)."""
 
 
 def _config(config: LossConfig | str) -> LossConfig:
@@ -173,7 +179,7 @@ class MTPCRLoss(nn.Module):
     on ``coarse_scores`` plus :func:`~pcreg.losses.overlap_head_loss` when ``use_overlap_head``),
     ``"descriptor"``, ``"correspondence"`` (the same rows, from :func:`~pcreg.losses.candidate_labels`),
     ``"inlier"`` and ``"pose"`` (:func:`~pcreg.losses.pose_loss` of ``initial_transform`` plus that of
-    ``transform``). ``"total"`` is the weighted sum (the pose term has weight 1: its weights are inside).
+    ``transform``). ``"total"`` is the weighted sum (the pose term weighted by ``pose_weight``).
 
     Args:
         config: A :class:`LossConfig` or a preset name.
@@ -272,6 +278,6 @@ class MTPCRLoss(nn.Module):
 
         w = {"detection": cfg.detection_weight, "spot": cfg.spot_weight, "coarse": cfg.coarse_weight,
              "descriptor": cfg.descriptor_weight, "correspondence": cfg.correspondence_weight,
-             "inlier": cfg.inlier_weight, "pose": 1.0}
+             "inlier": cfg.inlier_weight, "pose": cfg.pose_weight}
         terms["total"] = sum(w[name] * terms[name] for name in LOSS_TERMS)
         return terms

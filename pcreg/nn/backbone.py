@@ -212,7 +212,8 @@ class KPConvBlock(nn.Module):
 
     Shape:
         - Input: features (Ns, C_in), query_points (Nq, 3), support_points (Ns, 3), neighbors (Nq, K),
-          optional query lengths (B,)
+          optional query lengths (B,), optional precomputed kernel influence (Nq, K, P)
+          (:meth:`pcreg.nn.KPConv.influence`)
         - Output: (Nq, C_out)
 
     Examples:
@@ -232,8 +233,8 @@ class KPConvBlock(nn.Module):
         self.norm = PackedGroupNorm(group_norm, out_channels)
 
     def forward(self, features: Tensor, query_points: Tensor, support_points: Tensor, neighbors: Tensor,
-                query_lengths: Tensor | None = None) -> Tensor:
-        x = self.conv(features, query_points, support_points, neighbors)
+                query_lengths: Tensor | None = None, influence: Tensor | None = None) -> Tensor:
+        x = self.conv(features, query_points, support_points, neighbors, influence)
         return F.leaky_relu(self.norm(x, query_lengths), _SLOPE)
 
 
@@ -255,7 +256,8 @@ class ResidualBlock(nn.Module):
 
     Shape:
         - Input: features (Ns, C_in), query_points (Nq, 3), support_points (Ns, 3), neighbors (Nq, K),
-          optional query_lengths and support_lengths (B,)
+          optional query_lengths and support_lengths (B,), optional precomputed kernel influence
+          (Nq, K, P) of its KPConv (:meth:`pcreg.nn.KPConv.influence`)
         - Output: (Nq, C_out)
 
     Examples:
@@ -283,9 +285,10 @@ class ResidualBlock(nn.Module):
                          if in_channels != out_channels else None)
 
     def forward(self, features: Tensor, query_points: Tensor, support_points: Tensor, neighbors: Tensor,
-                query_lengths: Tensor | None = None, support_lengths: Tensor | None = None) -> Tensor:
+                query_lengths: Tensor | None = None, support_lengths: Tensor | None = None,
+                influence: Tensor | None = None) -> Tensor:
         x = self.unary1(features, support_lengths) if self.unary1 is not None else features
-        x = self.conv(x, query_points, support_points, neighbors, query_lengths)
+        x = self.conv(x, query_points, support_points, neighbors, query_lengths, influence)
         x = self.unary2(x, query_lengths)
         short = max_pool(features, neighbors) if self.strided else features
         if self.shortcut is not None:
@@ -611,13 +614,16 @@ class KPConvFPN(nn.Module):
         dtype = features.dtype
         pts = [p.to(dtype) for p in pyramid.points]
         lens, nbrs = pyramid.lengths, pyramid.neighbors
-        x = self.stem_conv(features, pts[0], pts[0], nbrs[0], lens[0])
-        x = self.stem_res(x, pts[0], pts[0], nbrs[0], lens[0], lens[0])
+        # convolutions on the same neighbourhoods with the same radius and sigma share one kernel influence
+        shared = self.stem_conv.conv.influence(pts[0], pts[0], nbrs[0])
+        x = self.stem_conv(features, pts[0], pts[0], nbrs[0], lens[0], shared)
+        x = self.stem_res(x, pts[0], pts[0], nbrs[0], lens[0], lens[0], shared)
         enc = [x]
         for i, (down, res1, res2) in enumerate(self.encoders, start=1):
             x = down(x, pts[i], pts[i - 1], pyramid.subsampling[i - 1], lens[i], lens[i - 1])
-            x = res1(x, pts[i], pts[i], nbrs[i], lens[i], lens[i])
-            x = res2(x, pts[i], pts[i], nbrs[i], lens[i], lens[i])
+            shared = res1.conv.conv.influence(pts[i], pts[i], nbrs[i])
+            x = res1(x, pts[i], pts[i], nbrs[i], lens[i], lens[i], shared)
+            x = res2(x, pts[i], pts[i], nbrs[i], lens[i], lens[i], shared)
             enc.append(x)
         outs = [enc[-1]]
         x = enc[-1]

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["KPConv", "kernel_point_conv", "load_kernel_points"]
+__all__ = ["KPConv", "kernel_influence", "kernel_point_conv", "load_kernel_points"]
 
 _KERNEL_FILES = {15: "kernel_points_15.txt"}
 _COUNT_MODES = ("valid", "positive")
@@ -83,10 +83,9 @@ def _positive(value: float, name: str) -> float:
     return v
 
 
-def _check_inputs(features: Tensor, query_points: Tensor, support_points: Tensor, neighbors: Tensor,
-                  kernel_points: Tensor, weights: Tensor) -> None:
-    for name, t in (("features", features), ("query_points", query_points), ("support_points", support_points),
-                    ("neighbors", neighbors), ("kernel_points", kernel_points), ("weights", weights)):
+def _check_geometry(query_points: Tensor, support_points: Tensor, neighbors: Tensor, kernel_points: Tensor) -> None:
+    for name, t in (("query_points", query_points), ("support_points", support_points),
+                    ("neighbors", neighbors), ("kernel_points", kernel_points)):
         if not isinstance(t, Tensor):
             raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
     for name, t in (("query_points", query_points), ("support_points", support_points),
@@ -95,10 +94,6 @@ def _check_inputs(features: Tensor, query_points: Tensor, support_points: Tensor
             hint = " (looks transposed: pass (N, 3))" if t.ndim == 2 and t.shape[0] == 3 else ""
             raise ValueError(f"{name} must have shape (N, 3), got {tuple(t.shape)}{hint}")
     ns = support_points.shape[0]
-    if features.ndim != 2 or features.shape[0] != ns:
-        raise ValueError(
-            f"features must have shape (len(support_points), C_in) = ({ns}, C_in), got {tuple(features.shape)}"
-        )
     if neighbors.ndim != 2 or neighbors.shape[0] != query_points.shape[0]:
         raise ValueError(
             f"neighbors must have shape (len(query_points), K) = ({query_points.shape[0]}, K), got "
@@ -111,6 +106,19 @@ def _check_inputs(features: Tensor, query_points: Tensor, support_points: Tensor
             f"neighbors must hold indices in [0, {ns}] (len(support_points) is the padding), got values in "
             f"[{int(neighbors.min())}, {int(neighbors.max())}]"
         )
+
+
+def _check_inputs(features: Tensor, query_points: Tensor, support_points: Tensor, neighbors: Tensor,
+                  kernel_points: Tensor, weights: Tensor) -> None:
+    for name, t in (("features", features), ("weights", weights)):
+        if not isinstance(t, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    _check_geometry(query_points, support_points, neighbors, kernel_points)
+    ns = support_points.shape[0]
+    if features.ndim != 2 or features.shape[0] != ns:
+        raise ValueError(
+            f"features must have shape (len(support_points), C_in) = ({ns}, C_in), got {tuple(features.shape)}"
+        )
     if weights.ndim != 3 or weights.shape[0] != kernel_points.shape[0] or weights.shape[1] != features.shape[1]:
         raise ValueError(
             f"weights must have shape (num_kernel_points, C_in, C_out) = ({kernel_points.shape[0]}, "
@@ -119,6 +127,66 @@ def _check_inputs(features: Tensor, query_points: Tensor, support_points: Tensor
     devices = {t.device for t in (features, query_points, support_points, neighbors, kernel_points, weights)}
     if len(devices) > 1:
         raise ValueError(f"all kpconv inputs must be on one device, got {sorted(map(str, devices))}")
+
+
+def _influence(query_points: Tensor, support_points: Tensor, neighbors: Tensor, kernel_points: Tensor,
+               sigma: float) -> Tensor:
+    needs_grad = torch.is_grad_enabled() and any(
+        t.requires_grad for t in (query_points, support_points, kernel_points))
+    with torch.set_grad_enabled(needs_grad):
+        nbrs = neighbors.long()
+        valid = nbrs < support_points.shape[0]
+        dtype = torch.promote_types(kernel_points.dtype, support_points.dtype)
+        safe = torch.where(valid, nbrs, torch.zeros_like(nbrs))
+        offsets = (support_points[safe] - query_points[:, None, :]).to(dtype)  # (Nq, K, 3)
+        kp = kernel_points.to(dtype)
+        d2 = (offsets * offsets).sum(-1, keepdim=True) - 2.0 * (offsets @ kp.T) + (kp * kp).sum(-1)
+        if needs_grad:  # sqrt has an infinite derivative at 0 (a neighbour on a kernel point): keep it out
+            pos = d2 > 0
+            dist = torch.where(pos, torch.sqrt(torch.where(pos, d2, torch.ones_like(d2))), torch.zeros_like(d2))
+            influence = torch.clamp(1.0 - dist / sigma, min=0.0)
+        else:
+            influence = (1.0 - d2.clamp_min_(0.0).sqrt_() / sigma).clamp_min_(0.0)
+        return influence * valid[..., None].to(dtype)
+
+
+def kernel_influence(query_points: Tensor, support_points: Tensor, neighbors: Tensor, kernel_points: Tensor,
+                     sigma: float) -> Tensor:
+    """The linear influence ``h(||(x_j - q) - k_p||)`` of every kernel point on every neighbour.
+
+    It depends on the geometry only, so convolutions sharing queries, supports, neighbourhoods, kernel and
+    ``sigma`` (the two residual blocks of a backbone level) can compute it once and pass it to
+    :func:`kernel_point_conv`. Squared distances use ``|o|^2 - 2 o.k + |k|^2`` (one small matrix product
+    instead of a (Nq, K, P, 3) difference tensor; in float32 the cancellation moves an influence by at most
+    about 5e-4, only for a neighbour lying on a shell kernel point). Padding slots get influence 0. It is
+    differentiable with respect to points that require grad (finite at coincident points), else computed
+    without building a graph.
+
+    Args:
+        query_points: (Nq, 3) output positions.
+        support_points: (Ns, 3) input positions.
+        neighbors: (Nq, K) int64 indices into the supports, padded with ``Ns``.
+        kernel_points: (P, 3) kernel points, already scaled by the radius.
+        sigma: influence distance of each kernel point, > 0.
+
+    Returns:
+        (Nq, K, P) influences in [0, 1], in the dtype of ``kernel_points`` promoted with the points'.
+
+    Shape:
+        - query_points: (Nq, 3), support_points: (Ns, 3), neighbors: (Nq, K), kernel_points: (P, 3)
+        - output: (Nq, K, P)
+
+    Examples:
+        >>> import torch
+        >>> from pcreg.nn.kpconv import kernel_influence
+        >>> pts = torch.tensor([[0.0, 0, 0], [0.1, 0, 0]])
+        >>> kp = torch.zeros(1, 3)                              # one kernel point at the query
+        >>> kernel_influence(pts[:1], pts, torch.tensor([[0, 1, 2]]), kp, sigma=0.2)[0, :, 0]
+        tensor([1.0000, 0.5000, 0.0000])
+    """
+    s = _positive(sigma, "sigma")
+    _check_geometry(query_points, support_points, neighbors, kernel_points)
+    return _influence(query_points, support_points, neighbors, kernel_points, s)
 
 
 def kernel_point_conv(
@@ -131,6 +199,7 @@ def kernel_point_conv(
     sigma: float,
     *,
     neighbor_count: Literal["valid", "positive"] = "valid",
+    influence: Tensor | None = None,
 ) -> Tensor:
     """Functional rigid KPConv (see the module docstring for the formula).
 
@@ -146,6 +215,8 @@ def kernel_point_conv(
             ``"positive"`` counts neighbours whose feature row sums to a positive value, the proxy used
             by the GeoTransformer/CAST code (identical to ``"valid"`` for positive features, e.g. the
             all-ones input; use it only to reproduce upstream numbers).
+        influence: the (Nq, K, P) result of :func:`kernel_influence` for these points, neighbours, kernel
+            and ``sigma``, to reuse it across convolutions with the same geometry; None computes it.
 
     Returns:
         (Nq, C_out) features, in the dtype of ``features``.
@@ -153,11 +224,13 @@ def kernel_point_conv(
     Shape:
         - features: (Ns, C_in), query_points: (Nq, 3), support_points: (Ns, 3)
         - neighbors: (Nq, K), kernel_points: (P, 3), weights: (P, C_in, C_out)
+        - influence: (Nq, K, P) or None
         - output: (Nq, C_out)
 
     Raises:
         TypeError: non-tensor inputs or a non-integer ``neighbors``.
-        ValueError: mismatched shapes, indices outside [0, Ns], inputs on several devices, bad ``sigma``.
+        ValueError: mismatched shapes, indices outside [0, Ns], inputs on several devices, bad ``sigma``,
+            an ``influence`` of the wrong shape.
 
     Examples:
         >>> import torch
@@ -173,24 +246,22 @@ def kernel_point_conv(
     if neighbor_count not in _COUNT_MODES:
         raise ValueError(f"neighbor_count must be one of {_COUNT_MODES}, got {neighbor_count!r}")
     _check_inputs(features, query_points, support_points, neighbors, kernel_points, weights)
-    ns = support_points.shape[0]
+    nq, k = neighbors.shape
+    p = kernel_points.shape[0]
+    if influence is None:
+        influence = _influence(query_points, support_points, neighbors, kernel_points, s)
+    elif not isinstance(influence, Tensor) or tuple(influence.shape) != (nq, k, p):
+        got = tuple(influence.shape) if isinstance(influence, Tensor) else type(influence).__name__
+        raise ValueError(f"influence must have shape (Nq, K, P) = {(nq, k, p)} (from kernel_influence with the "
+                         f"same points, neighbors and kernel), got {got}")
     nbrs = neighbors.long()
-    valid = nbrs < ns  # (Nq, K)
     dtype = features.dtype
-    # offsets of the neighbours from their query (the shadow support sits at the query: masked below)
-    safe = torch.where(valid, nbrs, torch.zeros_like(nbrs))
-    offsets = (support_points[safe] - query_points[:, None, :]).to(dtype)  # (Nq, K, 3)
-    diff = offsets[:, :, None, :] - kernel_points.to(dtype)[None, None, :, :]  # (Nq, K, P, 3)
-    d2 = (diff * diff).sum(-1)
-    pos = d2 > 0
-    dist = torch.where(pos, torch.sqrt(torch.where(pos, d2, torch.ones_like(d2))), torch.zeros_like(d2))
-    influence = torch.clamp(1.0 - dist / s, min=0.0) * valid[..., None].to(dtype)  # (Nq, K, P)
     padded = torch.cat([features, features.new_zeros((1, features.shape[1]))], dim=0)
     nb_feats = padded[nbrs]  # (Nq, K, C_in)
-    weighted = torch.einsum("qkp,qkc->qpc", influence, nb_feats)  # (Nq, P, C_in)
-    out = torch.einsum("qpc,pco->qo", weighted, weights.to(dtype))
+    weighted = torch.bmm(influence.to(dtype).transpose(1, 2), nb_feats)  # (Nq, P, C_in)
+    out = weighted.reshape(nq, -1) @ weights.to(dtype).reshape(-1, weights.shape[2])
     if neighbor_count == "valid":
-        count = valid.sum(dim=1)
+        count = (nbrs < support_points.shape[0]).sum(dim=1)
     else:
         count = (nb_feats.sum(dim=-1) > 0).sum(dim=1)
     return out / count.clamp(min=1).to(dtype)[:, None]
@@ -206,7 +277,7 @@ class KPConv(nn.Module):
         radius: neighbourhood radius; the unit-ball kernel disposition is scaled by it.
         sigma: influence distance of each kernel point.
         bias: add a learned (C_out,) bias (default False, as the backbone follows it with a GroupNorm).
-        neighbor_count: see :func:`kpconv`.
+        neighbor_count: see :func:`kernel_point_conv`.
 
     Attributes:
         weights: (kernel_size, C_in, C_out) parameter.
@@ -254,10 +325,16 @@ class KPConv(nn.Module):
         if self.bias is not None:
             nn.init.zeros_(self.bias)
 
-    def forward(self, features: Tensor, query_points: Tensor, support_points: Tensor, neighbors: Tensor) -> Tensor:
-        """Convolve ``features`` (on the supports) onto the queries; see :func:`kpconv`."""
+    def influence(self, query_points: Tensor, support_points: Tensor, neighbors: Tensor) -> Tensor:
+        """This layer's (Nq, K, P) kernel influence (see :func:`kernel_influence`), to share with a layer of the
+        same ``kernel_size``, ``radius`` and ``sigma`` on the same neighbourhoods."""
+        return kernel_influence(query_points, support_points, neighbors, self.kernel_points, self.sigma)
+
+    def forward(self, features: Tensor, query_points: Tensor, support_points: Tensor, neighbors: Tensor,
+                influence: Tensor | None = None) -> Tensor:
+        """Convolve ``features`` (on the supports) onto the queries; see :func:`kernel_point_conv`."""
         out = kernel_point_conv(features, query_points, support_points, neighbors, self.kernel_points, self.weights,
-                     self.sigma, neighbor_count=self.neighbor_count)
+                                self.sigma, neighbor_count=self.neighbor_count, influence=influence)
         return out if self.bias is None else out + self.bias
 
     def extra_repr(self) -> str:

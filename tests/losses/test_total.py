@@ -100,7 +100,8 @@ def test_presets():
                          c.correspondence_weight, c.inlier_weight, c.translation_weight, c.rotation_weight)
     assert weights(a) == (1, 0.1, 0.5, 1, 10, 1, 5, 20)
     assert weights(b) == (1, 0.2, 0.2, 1, 1, 1, 5, 20)
-    assert LOSS_PRESETS["cpu-small"] == dataclasses.replace(b, use_overlap_head=True)
+    assert (a.pose_weight, b.pose_weight) == (1.0, 1.0)
+    assert LOSS_PRESETS["cpu-small"] == dataclasses.replace(b, use_overlap_head=True, pose_weight=0.01)
     assert LossConfig.preset("3dmatch") is a
     assert LossConfig() == a
     assert LossConfig(**a.to_dict()) == a
@@ -140,7 +141,7 @@ def test_mtpcr_loss_finite_and_backward(preset, scale, head):
     cfg = loss.config
     w = dict(detection=cfg.detection_weight, spot=cfg.spot_weight, coarse=cfg.coarse_weight,
              descriptor=cfg.descriptor_weight, correspondence=cfg.correspondence_weight,
-             inlier=cfg.inlier_weight, pose=1.0)
+             inlier=cfg.inlier_weight, pose=cfg.pose_weight)
     assert terms["total"].item() == pytest.approx(sum(w[k] * terms[k].item() for k in LOSS_TERMS), rel=1e-6)
     # the fake geometry has positives everywhere the losses need them
     W = matching_weights(node_overlap(out.target_nodes, out.source_nodes, T, cfg.sigma_r), cfg.positive_overlap)
@@ -228,3 +229,13 @@ def test_mtpcr_loss_errors():
 def test_repr_lists_config():
     assert "sigma_r=1.2" in repr(MTPCRLoss("kitti"))
     assert np.isclose(MTPCRLoss("kitti").config.negative_radius, 0.6)
+
+
+def test_pose_weight_scales_only_the_pose_term():
+    out, T, _ = fake_output(seed=3)
+    full = MTPCRLoss(LossConfig())(out, T, pose=True)
+    light = MTPCRLoss(dataclasses.replace(LossConfig(), pose_weight=0.01))(out, T, pose=True)
+    assert torch.equal(full["pose"], light["pose"])
+    torch.testing.assert_close(full["total"] - light["total"], 0.99 * full["pose"])
+    with pytest.raises(ValueError, match="LossConfig.pose_weight"):
+        LossConfig(pose_weight=-1.0)

@@ -216,3 +216,36 @@ def test_script_check_mode(tmp_path, capsys):
     np.testing.assert_allclose(np.loadtxt(out), load_kernel_points(15), atol=1e-12)
     out.write_text("0 0 0\n")
     assert mod.main(["--check", "--output", str(out)]) == 1
+
+
+def test_kernel_influence_matches_direct_distances_and_is_reusable():
+    from pcreg.nn.kpconv import kernel_influence
+    from pcreg.ops import radius_neighbors
+
+    g = torch.Generator().manual_seed(3)
+    pts = torch.rand(200, 3, generator=g)
+    nbrs = radius_neighbors(pts, pts, 0.25, 24)
+    kp = torch.from_numpy(load_kernel_points(15, 0.25)).float()
+    inf = kernel_influence(pts, pts, nbrs, kp, 0.2)
+    valid = nbrs < len(pts)
+    off = pts[torch.where(valid, nbrs, 0)] - pts[:, None]
+    direct = (1 - (off[:, :, None] - kp).norm(dim=-1) / 0.2).clamp(min=0) * valid[..., None]
+    assert inf.shape == (200, nbrs.shape[1], 15)
+    torch.testing.assert_close(inf, direct, atol=1e-5, rtol=0)
+    f, w = torch.randn(200, 5, generator=g), torch.randn(15, 5, 7, generator=g)
+    torch.testing.assert_close(kernel_point_conv(f, pts, pts, nbrs, kp, w, 0.2, influence=inf),
+                               kernel_point_conv(f, pts, pts, nbrs, kp, w, 0.2))
+    with pytest.raises(ValueError, match=r"influence must have shape \(Nq, K, P\)"):
+        kernel_point_conv(f, pts, pts, nbrs, kp, w, 0.2, influence=inf[:, :, :3])
+    with pytest.raises(ValueError, match="neighbors must hold indices"):
+        kernel_influence(pts, pts, nbrs + 1000, kp, 0.2)
+
+
+def test_backbone_convolutions_that_share_an_influence_have_the_same_kernel():
+    from pcreg.nn.backbone import KPConvFPN
+
+    net = KPConvFPN.from_preset("cpu-small")
+    pairs = [(net.stem_conv.conv, net.stem_res.conv.conv)]
+    pairs += [(res1.conv.conv, res2.conv.conv) for _, res1, res2 in net.encoders]
+    for a, b in pairs:
+        assert a.sigma == b.sigma and torch.equal(a.kernel_points, b.kernel_points)
