@@ -40,6 +40,9 @@ TRAIN_SCANS = {
 SCAN_VOXEL = 1.0 / 80.0  # registration voxel of a diagonal-1 scan (as benchmarks/bench_classical.py)
 RECIPE = dict(epochs=12, lr=3e-4, weight_decay=1e-4, lr_step=2, lr_gamma=0.8, grad_clip=0.5, pretrain_epochs=1,
               checkpoint_every=100, random_state=0)
+#: Changes of the code's training behaviour during the run of the shipped weights (step: what changed).
+RUN_CHANGES = {5000: "the 'cpu-small' loss preset weights the pose term 0.01 instead of 1 (LossConfig.pose_weight: "
+                     "its gradient drowned the matching terms' under clipping; see docs/guide/losses.md)"}
 
 
 def load_scan(path: Path) -> np.ndarray:
@@ -94,7 +97,8 @@ def write_curve(log: dict, args) -> None:
             f"{', '.join(sorted(TRAIN_SCANS))}; rotations up to {args.max_rotation:g} deg, overlap 10-90 %), "
             f"recipe {json.dumps(RECIPE)}. Validation: 24 held-out synthetic pairs (seed 11), RRE < 15 deg and "
             f"RTE < 12 voxels. Trained in chunks with `--hours`, resumed exactly from `runs/cpu-small/last.pt`.\n\n"
-            f"{table}\n")
+            + "".join(f"Changed at step {k}: {v}.\n\n" for k, v in log.get("changes", {}).items())
+            + f"{table}\n")
     write_report("training", "Training curve of the shipped cpu-small weights",
                  "python scripts/train_shipped_model.py --run runs/cpu-small --hours H  (then --export)", body)
 
@@ -130,7 +134,8 @@ def main(argv=None) -> int:
         reg.history_ = ckpt["state"]["history"]
         reg.save(args.export)
         log = {"command": "python scripts/train_shipped_model.py " + " ".join(sys.argv[1:] if argv is None else argv),
-               "recipe": RECIPE, "state": {k: ckpt["state"][k] for k in ("epoch", "position", "global_step")},
+               "recipe": RECIPE, "changes": {str(k): v for k, v in RUN_CHANGES.items()},
+               "state": {k: ckpt["state"][k] for k in ("epoch", "position", "global_step")},
                "history": ckpt["state"]["history"], "data": {"synthetic": args.num_synthetic, "scan": args.num_scan,
                                                              "max_rotation": args.max_rotation,
                                                              "scans": sorted(TRAIN_SCANS)}}
