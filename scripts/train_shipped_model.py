@@ -111,7 +111,7 @@ def main(argv=None) -> int:
     ap.add_argument("--num-scan", type=int, default=384)
     ap.add_argument("--max-rotation", type=float, default=60.0)
     ap.add_argument("--export", type=Path, default=None, help="write the current weights there and exit")
-    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=None, help="torch and numba threads (default: all cores)")
     args = ap.parse_args(argv)
 
     import torch
@@ -119,8 +119,11 @@ def main(argv=None) -> int:
     from pcreg.registration import MTPCRRegistrator
     from pcreg.training import CHECKPOINT_NAME, load_checkpoint
 
-    if args.threads:
+    if args.threads:  # torch and numba: an idle-waiting numba team beside another job stalls every kernel
+        import numba
+
         torch.set_num_threads(args.threads)
+        numba.set_num_threads(max(1, min(args.threads, numba.config.NUMBA_NUM_THREADS)))
     reg = MTPCRRegistrator("cpu-small", checkpoint_dir=args.run, max_time=args.hours * 3600, verbose=1, **RECIPE)
     if args.export is not None:
         from pcreg.models import MTPCRConfig
