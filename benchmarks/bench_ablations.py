@@ -2,14 +2,17 @@
 
 Configurations (each a :class:`pcreg.models.MTPCRConfig` built from the ``"cpu-small"`` preset with the
 shared overrides below and one change; the MT-PCR row, hybrid blocks over Z-order without order
-indicator, is the reference of all three ablations):
+indicator, is the reference of all the ablations):
 
 - (a) coarse block: ``"hybrid"`` (MT-PCR: Mamba then Transformer cross-attention), ``"mamba"`` (Mamba
   only), ``"transformer"`` (plain self- and cross-attention), ``"geometric"`` (CAST's geometric
   self-attention with GeoTransformer's structure embedding);
 - (b) serialization order of the three hybrid blocks: ``("z",) * 3`` (MT-PCR), ``("hilbert",) * 3``,
   ``("xyz",) * 3`` (lexicographic);
-- (c) order indicator (PointMamba's per-order affine): off (MT-PCR) vs on.
+- (c) order indicator (PointMamba's per-order affine): off (MT-PCR) vs on;
+- (d) seed criterion of the consistency-aware self-attention: seeds among the nodes whose compatibility is
+  at or above 0.3 x the maximum (``"above"``, pcreg's default, the stated idea) vs below it (``"below"``,
+  what CAST's code does).
 
 Recipe, the same for every configuration: shared overrides ``max_points=1500``, ``num_blocks=3``;
 :class:`pcreg.registration.learned.MTPCRRegistrator` with ``voxel_size=0.025``, ``--steps`` optimizer
@@ -32,7 +35,7 @@ Metrics on the held-out pairs (means over pairs unless said otherwise):
 - **RR**: fraction of pairs with RRE < 15 degrees and RTE < 0.3 m; **RRE / RTE**: medians over pairs;
 - **train s**: wall time of ``fit``; **params**: trainable parameters of the network.
 
-Sizing: the default of 72 steps (4 epochs of 18 pairs) keeps the full run of 7 configurations under 20
+Sizing: the default of 72 steps (4 epochs of 18 pairs) keeps the full run of 8 configurations near 20
 minutes on one thread. A first 20-step MT-PCR trial took about 2.4 s per training step on one thread of a
 2-core Xeon that was also running another training job; the full default run then took 18.4 minutes there
 (84-161 s of training per configuration, 319 s for the geometric block, 7-14 s for the 16 held-out pairs).
@@ -82,8 +85,10 @@ CONFIGS = {
     "hilbert": ("b", "hybrid, Hilbert order", dict(orders=("hilbert",) * 3)),
     "xyz": ("b", "hybrid, xyz (lexicographic) order", dict(orders=("xyz",) * 3)),
     "indicator": ("c", "hybrid, z-order, order indicator on", dict(order_indicator=True)),
+    "seeds-below": ("d", "hybrid, seeds below the compatibility threshold (CAST's code)",
+                    dict(seed_criterion="below")),
 }
-DEFAULT_CONFIGS = ("mtpcr", "mamba", "transformer", "geometric", "hilbert", "xyz", "indicator")
+DEFAULT_CONFIGS = ("mtpcr", "mamba", "transformer", "geometric", "hilbert", "xyz", "indicator", "seeds-below")
 QUICK_CONFIGS = ("mtpcr", "transformer")
 QUICK_MAX_POINTS = 600  # --quick only: a smoke run, not a measurement
 
@@ -225,7 +230,7 @@ def main(argv=None) -> int:
     ]
     command = "python benchmarks/bench_ablations.py " + " ".join(shlex.quote(a) for a in
                                                                  (sys.argv[1:] if argv is None else argv))
-    title = "Ablations: coarse block, serialization order, order indicator"
+    title = "Ablations: coarse block, serialization order, order indicator, seed criterion"
     if args.out is not None:
         out = args.out.resolve()
         _common.RESULTS_DIR = out.parent  # write_report writes RESULTS_DIR/<name>.md
