@@ -38,7 +38,7 @@ TRAIN_SCANS = {
     "lion": "outdoor/lion_takanawa_xyz.npy",
 }
 SCAN_VOXEL = 1.0 / 80.0  # registration voxel of a diagonal-1 scan (as benchmarks/bench_classical.py)
-RECIPE = dict(epochs=12, lr=3e-4, weight_decay=1e-4, lr_step=2, lr_gamma=0.8, grad_clip=0.5, pretrain_epochs=1,
+RECIPE = dict(epochs=14, lr=3e-4, weight_decay=1e-4, lr_step=2, lr_gamma=0.8, grad_clip=0.5, pretrain_epochs=1,
               checkpoint_every=100, random_state=0)
 #: Changes of the code's training behaviour during the run of the shipped weights (step: what changed).
 RUN_CHANGES = {5000: "the 'cpu-small' loss preset weights the pose term 0.01 instead of 1 (LossConfig.pose_weight: "
