@@ -21,6 +21,19 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS_DIR = ROOT / "docs" / "benchmarks"
 
 
+def set_threads(n: int) -> None:
+    """Use ``n`` threads in torch and numba (numba capped at its pool size).
+
+    Set both: a numba team left at every core idle-waits beside another job and stalls each parallel kernel
+    (training beside a second job ran 8x slower with only torch pinned).
+    """
+    import numba
+    import torch
+
+    torch.set_num_threads(n)
+    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
+
+
 def best_time(fn: Callable[[], object], repeats: int = 5, warmup: int = 1) -> float:
     """Minimum wall time of ``fn()`` in seconds over ``repeats`` runs, after ``warmup`` runs."""
     for _ in range(warmup):

@@ -65,7 +65,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402
-from _common import markdown_table, write_report  # noqa: E402
+from _common import markdown_table, set_threads, write_report  # noqa: E402
 
 VOXEL = 0.025
 BASE_OVERRIDES = dict(max_points=1500, num_blocks=3)
@@ -91,15 +91,6 @@ CONFIGS = {
 DEFAULT_CONFIGS = ("mtpcr", "mamba", "transformer", "geometric", "hilbert", "xyz", "indicator", "seeds-below")
 QUICK_CONFIGS = ("mtpcr", "transformer")
 QUICK_MAX_POINTS = 600  # --quick only: a smoke run, not a measurement
-
-
-def set_threads(n: int) -> None:
-    """Use ``n`` threads in torch and numba."""
-    import numba
-    import torch
-
-    torch.set_num_threads(n)
-    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
 
 
 def make_registrator(name: str, epochs: int, steps_per_epoch: int, base: dict = BASE_OVERRIDES):

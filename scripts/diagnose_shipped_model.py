@@ -29,6 +29,8 @@ os.environ.setdefault("NUMBA_THREADING_LAYER", "omp")
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from _common import set_threads  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -41,11 +43,9 @@ def main(argv=None) -> int:
     if args.pairs < 1:
         ap.error("--pairs must be >= 1")
 
-    import numba
     import torch
 
-    torch.set_num_threads(args.threads)
-    numba.set_num_threads(max(1, min(args.threads, numba.config.NUMBA_NUM_THREADS)))
+    set_threads(args.threads)
     from train_shipped_model import training_data
 
     from pcreg.losses import LOSS_TERMS, MTPCRLoss

@@ -28,6 +28,9 @@ os.environ.setdefault("NUMBA_THREADING_LAYER", "omp")
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from _common import markdown_table, set_threads, write_report  # noqa: E402
+
 DATA = Path(os.environ.get("PCREG_DATA", "/work/shared/data"))
 TRAIN_SCANS = {
     "bunny": "objects/StanfordBunny.ply",
@@ -81,9 +84,6 @@ def training_data(num_synthetic: int, num_scan: int, max_rotation: float):
 
 def write_curve(log: dict, args) -> None:
     """docs/benchmarks/training.md: the recipe and the per-epoch curve of the exported weights."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    from _common import markdown_table, write_report
-
     rows = [[int(h["epoch"]), int(h["steps"]), "yes" if h["teacher_forced"] else "no", f"{h['lr']:.2e}",
              f"{h['total']:.2f}", f"{h['coarse']:.2f}", f"{h['descriptor']:.2f}", f"{h['pose']:.2f}",
              f"{h.get('val_recall', float('nan')):.1%}", f"{h.get('val_rre_median', float('nan')):.1f}",
@@ -114,16 +114,11 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch and numba threads (default: all cores)")
     args = ap.parse_args(argv)
 
-    import torch
-
     from pcreg.registration import MTPCRRegistrator
     from pcreg.training import CHECKPOINT_NAME, load_checkpoint
 
-    if args.threads:  # torch and numba: an idle-waiting numba team beside another job stalls every kernel
-        import numba
-
-        torch.set_num_threads(args.threads)
-        numba.set_num_threads(max(1, min(args.threads, numba.config.NUMBA_NUM_THREADS)))
+    if args.threads:
+        set_threads(args.threads)
     reg = MTPCRRegistrator("cpu-small", checkpoint_dir=args.run, max_time=args.hours * 3600, verbose=1, **RECIPE)
     if args.export is not None:
         from pcreg.models import MTPCRConfig
