@@ -61,9 +61,7 @@ def main(argv=None) -> int:
     model.train()
     loss = MTPCRLoss(model.config.loss)
     cfg = loss.config
-    weight = {"detection": cfg.detection_weight, "spot": cfg.spot_weight, "coarse": cfg.coarse_weight,
-              "descriptor": cfg.descriptor_weight, "correspondence": cfg.correspondence_weight,
-              "inlier": cfg.inlier_weight, "pose": cfg.pose_weight}
+    weight = cfg.term_weights()
     train, _ = training_data(384, 384, 60.0)
     pairs = reg._training_pairs(train, augment=False)
     params = [p for p in model.parameters() if p.requires_grad]

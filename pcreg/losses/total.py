@@ -138,6 +138,17 @@ class LossConfig:
                              f"{', '.join(map(repr, LOSS_PRESETS))}, or build a LossConfig(...)")
         return LOSS_PRESETS[name]
 
+    def term_weights(self) -> dict[str, float]:
+        """The weight of each term of :data:`LOSS_TERMS` in the total, in that order.
+
+        Examples:
+            >>> LossConfig.preset("cpu-small").term_weights()["pose"]
+            0.01
+        """
+        return {"detection": self.detection_weight, "spot": self.spot_weight, "coarse": self.coarse_weight,
+                "descriptor": self.descriptor_weight, "correspondence": self.correspondence_weight,
+                "inlier": self.inlier_weight, "pose": self.pose_weight}
+
     def to_dict(self) -> dict[str, Any]:
         """The fields as a plain dict (JSON-serialisable), e.g. for a checkpoint's ``config.json``.
 
@@ -276,8 +287,6 @@ class MTPCRLoss(nn.Module):
         else:
             terms["pose"] = torch.zeros((), dtype=target_nodes.dtype, device=target_nodes.device)
 
-        w = {"detection": cfg.detection_weight, "spot": cfg.spot_weight, "coarse": cfg.coarse_weight,
-             "descriptor": cfg.descriptor_weight, "correspondence": cfg.correspondence_weight,
-             "inlier": cfg.inlier_weight, "pose": cfg.pose_weight}
+        w = cfg.term_weights()
         terms["total"] = sum(w[name] * terms[name] for name in LOSS_TERMS)
         return terms

@@ -239,3 +239,10 @@ def test_pose_weight_scales_only_the_pose_term():
     torch.testing.assert_close(full["total"] - light["total"], 0.99 * full["pose"])
     with pytest.raises(ValueError, match="LossConfig.pose_weight"):
         LossConfig(pose_weight=-1.0)
+
+
+def test_term_weights_follow_the_fields_in_term_order():
+    cfg = dataclasses.replace(LossConfig.preset("kitti"), spot_weight=0.3, pose_weight=0.5)
+    w = cfg.term_weights()
+    assert tuple(w) == LOSS_TERMS
+    assert w == dict(detection=1.0, spot=0.3, coarse=0.2, descriptor=1.0, correspondence=1.0, inlier=1.0, pose=0.5)
