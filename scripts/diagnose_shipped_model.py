@@ -50,6 +50,7 @@ def main(argv=None) -> int:
 
     from pcreg.losses import LOSS_TERMS, MTPCRLoss
     from pcreg.losses.labels import candidate_labels
+    from pcreg.metrics import patch_inlier_ratio
     from pcreg.registration import MTPCRRegistrator, load
     from pcreg.training import load_checkpoint
 
@@ -81,8 +82,9 @@ def main(argv=None) -> int:
             T = torch.as_tensor(pair.T_target_source, dtype=out.target_nodes.dtype)
             move = lambda x: x @ T[:3, :3].T + T[:3, 3]  # noqa: E731
             corr = out.coarse_correspondences
-            d_node = (move(out.source_nodes[corr[:, 1]]) - out.target_nodes[corr[:, 0]]).norm(dim=1)
-            pir = float((d_node < 2 * model.config.keypoint_node_radius).float().mean()) if len(corr) else 0.0
+            pir = patch_inlier_ratio(out.source_nodes[corr[:, 1]].double().numpy(),
+                                     out.target_nodes[corr[:, 0]].double().numpy(), pair.T_target_source,
+                                     radius=2 * model.config.keypoint_node_radius)
             lab = candidate_labels(out.candidate_points, out.candidate_mask, out.anchor_points, T,
                                    cfg.positive_radius, cfg.negative_radius)
             rows = lab.row_mask
