@@ -24,7 +24,8 @@ resampling voxels; 1.5 x 2.5 cm on the synthetic scenes); MT-PCR gets the data v
 and RTE < 12 classical voxels (0.45 m on the synthetic scenes; 3DMatch's 0.3 m is 12 of its 2.5 cm voxels).
 Times are those of ``register`` (pair generation excluded) after one warm-up call of every method.
 
-Run: ``.venv/bin/python benchmarks/bench_accuracy.py`` (``--quick``: 2 pairs per group, a smoke run).
+Run: ``.venv/bin/python benchmarks/bench_accuracy.py`` (``--quick``: 2 pairs per group, a smoke run;
+``--pairs-json benchmarks/out/accuracy_pairs.json``: every pair's result, for a failure analysis).
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ os.environ.setdefault("NUMBA_THREADING_LAYER", "omp")
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import markdown_table, write_report  # noqa: E402
+from _common import markdown_table, write_report, write_text_atomic  # noqa: E402
 from bench_classical import _quiet_open3d, load_scan, registration_voxel  # noqa: E402
 
 HELD_OUT_SCANS = ("armadillo", "building")
@@ -196,12 +197,18 @@ def main(argv=None) -> int:
     ap.add_argument("--per-group", type=int, default=24, help="pairs per (data set, overlap band)")
     ap.add_argument("--max-rotation", type=float, default=60.0)
     ap.add_argument("--quick", action="store_true", help="2 pairs per group; no report written")
+    ap.add_argument("--pairs-json", type=Path, default=None,
+                    help="also write every (pair, method) result there: RRE, RTE (voxels), time, success")
     args = ap.parse_args(argv)
     per_group = 2 if args.quick else args.per_group
     groups, rows = run(per_group, args.max_rotation)
     command = "python benchmarks/bench_accuracy.py" + (" " + " ".join(argv if argv is not None else sys.argv[1:])
                                                        if (argv if argv is not None else sys.argv[1:]) else "")
     print(report(groups, rows, command, args.max_rotation, write=not args.quick))
+    if args.pairs_json is not None:
+        import json
+
+        write_text_atomic(args.pairs_json, json.dumps({"command": command, "rows": rows}, indent=1) + "\n")
     return 0
 
 

@@ -11,8 +11,13 @@ Each run trains for at most ``--hours`` and checkpoints (atomically) into ``--ru
 again to continue exactly where it stopped. ``--export`` writes the current weights as a Registrator
 folder (config.json + weights.pt) plus ``training_log.json``.
 
+A new *phase* (other learning-rate settings, which a resumed run refuses) is a new ``--run`` folder that
+starts from exported weights (``--warm-start``) with changed ``--recipe`` entries; pass the same
+``--warm-start`` to ``--export`` so that the log and the curve keep every phase.
+
     .venv/bin/python scripts/train_shipped_model.py --run runs/cpu-small --hours 1.4
     .venv/bin/python scripts/train_shipped_model.py --run runs/cpu-small --export pcreg/weights/cpu-small
+    .venv/bin/python scripts/train_shipped_model.py --run runs/phase2 --warm-start WEIGHTS --recipe '{"lr": 2e-4}'
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ TRAIN_SCANS = {
     "lion": "outdoor/lion_takanawa_xyz.npy",
 }
 SCAN_VOXEL = 1.0 / 80.0  # registration voxel of a diagonal-1 scan (as benchmarks/bench_classical.py)
-RECIPE = dict(epochs=14, lr=3e-4, weight_decay=1e-4, lr_step=2, lr_gamma=0.8, grad_clip=0.5, pretrain_epochs=1,
+RECIPE = dict(epochs=24, lr=3e-4, weight_decay=1e-4, lr_step=2, lr_gamma=0.8, grad_clip=0.5, pretrain_epochs=1,
               checkpoint_every=100, random_state=0)
 #: Changes of the code's training behaviour during the run of the shipped weights (step: what changed).
 RUN_CHANGES = {5000: "the 'cpu-small' loss preset weights the pose term 0.01 instead of 1 (LossConfig.pose_weight: "
@@ -82,23 +87,38 @@ def training_data(num_synthetic: int, num_scan: int, max_rotation: float):
     return Concat(synthetic, scan_pairs), validation
 
 
-def write_curve(log: dict, args) -> None:
-    """docs/benchmarks/training.md: the recipe and the per-epoch curve of the exported weights."""
-    rows = [[int(h["epoch"]), int(h["steps"]), "yes" if h["teacher_forced"] else "no", f"{h['lr']:.2e}",
+def _curve_rows(history: list[dict], phase: int) -> list[list]:
+    return [[phase, int(h["epoch"]), int(h["steps"]), "yes" if h["teacher_forced"] else "no", f"{h['lr']:.2e}",
              f"{h['total']:.2f}", f"{h['coarse']:.2f}", f"{h['descriptor']:.2f}", f"{h['pose']:.2f}",
              f"{h.get('val_recall', float('nan')):.1%}", f"{h.get('val_rre_median', float('nan')):.1f}",
-             f"{h['seconds'] / 60:.1f}"] for h in log["history"]]
-    table = markdown_table(["epoch", "steps", "teacher forced", "lr", "loss", "coarse", "descriptor", "pose",
+             f"{h['seconds'] / 60:.1f}"] for h in history]
+
+
+def _phases(log: dict) -> list[dict]:
+    """The training phases of an exported log, first to last (a warm-started run lists its parent's first)."""
+    return [*log.get("warm_start", []), log]
+
+
+def write_curve(log: dict, args) -> None:
+    """docs/benchmarks/training.md: the recipe and the per-epoch curve of the exported weights, every phase."""
+    phases = _phases(log)
+    rows = [row for k, ph in enumerate(phases, 1) for row in _curve_rows(ph["history"], k)]
+    table = markdown_table(["phase", "epoch", "steps", "teacher forced", "lr", "loss", "coarse", "descriptor", "pose",
                             "val. recall", "val. median RRE (deg)", "minutes"], rows)
-    st = log["state"]
-    partial = f" + {st['position']} pairs" if st["position"] else ""
-    body = (f"Shipped `cpu-small` weights: {st['global_step']} steps ({st['epoch']} full epochs{partial}) "
-            f"on {args.num_synthetic} SyntheticScenes pairs + {args.num_scan} ScanPairs pairs per epoch (scans "
-            f"{', '.join(sorted(TRAIN_SCANS))}; rotations up to {args.max_rotation:g} deg, overlap 10-90 %), "
-            f"recipe {json.dumps(RECIPE)}. Validation: 24 held-out synthetic pairs (seed 11), RRE < 15 deg and "
-            f"RTE < 12 voxels. Trained in chunks with `--hours`, resumed exactly from `runs/cpu-small/last.pt`.\n\n"
-            + "".join(f"Changed at step {k}: {v}.\n\n" for k, v in log.get("changes", {}).items())
-            + f"{table}\n")
+    text = []
+    for k, ph in enumerate(phases, 1):
+        st = ph["state"]
+        partial = f" + {st['position']} pairs" if st["position"] else ""
+        start = "from scratch" if k == 1 else f"warm-started from the weights of phase {k - 1}"
+        text.append(f"Phase {k} ({start}): {st['global_step']} steps ({st['epoch']} full epochs{partial}), "
+                    f"recipe `{json.dumps(ph['recipe'])}`, command `{ph['command']}`.\n\n"
+                    + "".join(f"Changed at step {s} of phase {k}: {v}.\n\n"
+                              for s, v in ph.get("changes", {}).items()))
+    body = (f"Shipped `cpu-small` weights, trained on {args.num_synthetic} SyntheticScenes pairs + {args.num_scan} "
+            f"ScanPairs pairs per epoch (scans {', '.join(sorted(TRAIN_SCANS))}; rotations up to "
+            f"{args.max_rotation:g} deg, overlap 10-90 %). Validation: 24 held-out synthetic pairs (seed 11), "
+            f"RRE < 15 deg and RTE < 12 voxels. Trained in chunks with `--hours`, each phase resumed exactly from "
+            f"the `last.pt` of its run folder.\n\n" + "".join(text) + f"{table}\n")
     write_report("training", "Training curve of the shipped cpu-small weights",
                  "python scripts/train_shipped_model.py --run runs/cpu-small --hours H  (then --export)", body)
 
@@ -112,31 +132,48 @@ def main(argv=None) -> int:
     ap.add_argument("--max-rotation", type=float, default=60.0)
     ap.add_argument("--export", type=Path, default=None, help="write the current weights there and exit")
     ap.add_argument("--threads", type=int, default=None, help="torch and numba threads (default: all cores)")
+    ap.add_argument("--warm-start", type=Path, default=None,
+                    help="start a new phase (a new --run folder) from these exported weights")
+    ap.add_argument("--recipe", type=json.loads, default={},
+                    help="JSON of RECIPE entries to change for this run, e.g. '{\"lr\": 2e-4}'")
     args = ap.parse_args(argv)
+    unknown = sorted(set(args.recipe) - set(RECIPE))
+    if unknown:
+        ap.error(f"--recipe: unknown entries {unknown}; known: {sorted(RECIPE)}")
+    recipe = {**RECIPE, **args.recipe}
 
     from pcreg.registration import MTPCRRegistrator
     from pcreg.training import CHECKPOINT_NAME, load_checkpoint
 
     if args.threads:
         set_threads(args.threads)
-    reg = MTPCRRegistrator("cpu-small", checkpoint_dir=args.run, max_time=args.hours * 3600, verbose=1, **RECIPE)
+    reg = MTPCRRegistrator("cpu-small", weights=args.warm_start, checkpoint_dir=args.run,
+                           max_time=args.hours * 3600, verbose=1, **recipe)
     if args.export is not None:
         from pcreg.models import MTPCRConfig
 
         # the full configuration (not the preset's name, which may change) and no run-specific paths
-        reg = MTPCRRegistrator(MTPCRConfig.preset("cpu-small").to_dict(), verbose=0, **RECIPE)
         ckpt = load_checkpoint(args.run / CHECKPOINT_NAME)
+        run_recipe = {k: v for k, v in ckpt["recipe"].items() if k in RECIPE}
+        reg = MTPCRRegistrator(MTPCRConfig.preset("cpu-small").to_dict(), verbose=0, **run_recipe)
         model = reg._new_model()
         model.load_state_dict(ckpt["model"])
         reg.model_ = model.eval()
         reg.history_ = ckpt["state"]["history"]
+        parent = None
+        if args.warm_start is not None:  # read before saving: the export may replace the warm-start folder
+            parent = json.loads((args.warm_start / "training_log.json").read_text())
         reg.save(args.export)
         log = {"command": "python scripts/train_shipped_model.py " + " ".join(sys.argv[1:] if argv is None else argv),
-               "recipe": RECIPE, "changes": {str(k): v for k, v in RUN_CHANGES.items()},
+               "recipe": run_recipe, "changes": {str(k): v for k, v in RUN_CHANGES.items()} if parent is None else {},
                "state": {k: ckpt["state"][k] for k in ("epoch", "position", "global_step")},
                "history": ckpt["state"]["history"], "data": {"synthetic": args.num_synthetic, "scan": args.num_scan,
                                                              "max_rotation": args.max_rotation,
                                                              "scans": sorted(TRAIN_SCANS)}}
+        if parent is not None:
+            log["warm_start"] = _phases(parent)
+            for ph in log["warm_start"]:
+                ph.pop("warm_start", None)
         (args.export / "training_log.json").write_text(json.dumps(log, indent=1) + "\n")
         write_curve(log, args)
         print(f"exported epoch {ckpt['state']['epoch']} step {ckpt['state']['global_step']} to {args.export}")
