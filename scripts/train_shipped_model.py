@@ -46,7 +46,7 @@ TRAIN_SCANS = {
     "lion": "outdoor/lion_takanawa_xyz.npy",
 }
 SCAN_VOXEL = 1.0 / 80.0  # registration voxel of a diagonal-1 scan (as benchmarks/bench_classical.py)
-RECIPE = dict(epochs=24, lr=3e-4, weight_decay=1e-4, lr_step=2, lr_gamma=0.8, grad_clip=0.5, pretrain_epochs=1,
+RECIPE = dict(epochs=23, lr=3e-4, weight_decay=1e-4, lr_step=2, lr_gamma=0.8, grad_clip=0.5, pretrain_epochs=1,
               checkpoint_every=100, random_state=0)
 #: Changes of the code's training behaviour during the run of the shipped weights (step: what changed).
 RUN_CHANGES = {5000: "the 'cpu-small' loss preset weights the pose term 0.01 instead of 1 (LossConfig.pose_weight: "
@@ -111,7 +111,7 @@ def write_curve(log: dict, args) -> None:
         partial = f" + {st['position']} pairs" if st["position"] else ""
         start = "from scratch" if k == 1 else f"warm-started from the weights of phase {k - 1}"
         text.append(f"Phase {k} ({start}): {st['global_step']} steps ({st['epoch']} full epochs{partial}), "
-                    f"recipe `{json.dumps(ph['recipe'])}`, command `{ph['command']}`.\n\n"
+                    f"recipe `{json.dumps(ph['recipe'])}`, exported by `{ph['command']}`.\n\n"
                     + "".join(f"Changed at step {s} of phase {k}: {v}.\n\n"
                               for s, v in ph.get("changes", {}).items()))
     body = (f"Shipped `cpu-small` weights, trained on {args.num_synthetic} SyntheticScenes pairs + {args.num_scan} "
@@ -154,7 +154,8 @@ def main(argv=None) -> int:
 
         # the full configuration (not the preset's name, which may change) and no run-specific paths
         ckpt = load_checkpoint(args.run / CHECKPOINT_NAME)
-        run_recipe = {k: v for k, v in ckpt["recipe"].items() if k in RECIPE}
+        # the run's own settings (the checkpoint's; it does not store checkpoint_every)
+        run_recipe = {**recipe, **{k: v for k, v in ckpt["recipe"].items() if k in RECIPE}}
         reg = MTPCRRegistrator(MTPCRConfig.preset("cpu-small").to_dict(), verbose=0, **run_recipe)
         model = reg._new_model()
         model.load_state_dict(ckpt["model"])
