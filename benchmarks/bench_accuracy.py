@@ -55,20 +55,29 @@ LABEL = {"open3d": "Open3D FPFH+RANSAC+ICP", "pcreg": "pcreg FPFH+RANSAC+ICP", "
          "mtpcr-icp": "MT-PCR + ICP"}
 
 
-def make_pairs(per_group: int, max_rotation: float):
-    """{(dataset, band): [(pair, classical voxel, mtpcr voxel)]}."""
+def make_pairs(per_group: int, max_rotation: float, *, scans: tuple[str, ...] = HELD_OUT_SCANS,
+               scan_seed: int = 100, synthetic_seed: int = 200, per_scan: int | None = None,
+               bands: tuple[str, ...] = tuple(BANDS)):
+    """{(dataset, band): [(pair, classical voxel, mtpcr voxel)]}.
+
+    The defaults are the benchmark's held-out test pairs; ``scripts/validate_shipped_model.py`` builds its
+    validation pairs the same way from other scans and seeds. ``per_scan`` defaults to ``per_group`` split
+    over the scans; the synthetic group has ``per_group`` pairs.
+    """
     from pcreg.data import ScanPairs, SyntheticScenes
 
     groups = {}
+    n_scan = max(1, per_group // len(scans)) if per_scan is None else per_scan
     for b, (band, rng) in enumerate(BANDS.items()):
+        if band not in bands:
+            continue
         items = []
-        per_scan = max(1, per_group // len(HELD_OUT_SCANS))
-        for k, name in enumerate(HELD_OUT_SCANS):
-            sp = ScanPairs(load_scan(name), num_pairs=per_scan, overlap_range=rng, max_rotation=max_rotation,
-                           random_state=100 + 10 * b + k, names=[name])
+        for k, name in enumerate(scans):
+            sp = ScanPairs(load_scan(name), num_pairs=n_scan, overlap_range=rng, max_rotation=max_rotation,
+                           random_state=scan_seed + 10 * b + k, names=[name])
             items.extend((p, registration_voxel(p), SCAN_DATA_VOXEL) for p in sp)
         groups[("real scans", band)] = items
-        syn = SyntheticScenes(per_group, overlap_range=rng, max_rotation=max_rotation, random_state=200 + b)
+        syn = SyntheticScenes(per_group, overlap_range=rng, max_rotation=max_rotation, random_state=synthetic_seed + b)
         groups[("synthetic", band)] = [(p, 1.5 * SYNTHETIC_VOXEL, SYNTHETIC_VOXEL) for p in syn]
     return groups
 
