@@ -105,9 +105,20 @@ def _configure(name: str, reg, voxel: float, data_voxel: float) -> None:
         reg.set_params(mtpcr__voxel_size=data_voxel, icp__voxel_size=voxel)
 
 
-def run(per_group: int, max_rotation: float):
+def pose_errors(T, pair, voxel: float) -> tuple[float, float]:
+    """(RRE in degrees, RTE in classical voxels) of the estimate ``T`` (4, 4) against ``pair``'s ground truth."""
     from pcreg.metrics import rotation_error, translation_error
 
+    return (float(rotation_error(T, pair.T_target_source)),
+            float(translation_error(T, pair.T_target_source)) / voxel)
+
+
+def is_registered(rre: float, rte_voxels: float) -> bool:
+    """The success rule: RRE < ``RRE_MAX`` degrees and RTE < ``RTE_MAX_VOXELS`` classical voxels."""
+    return bool(rre < RRE_MAX and rte_voxels < RTE_MAX_VOXELS)
+
+
+def run(per_group: int, max_rotation: float):
     _quiet_open3d()
     groups = make_pairs(per_group, max_rotation)
     methods = make_methods()
@@ -129,11 +140,10 @@ def run(per_group: int, max_rotation: float):
                     t0 = time.perf_counter()
                     res = reg.register(pair.source, pair.target)
                     dt = time.perf_counter() - t0
-                rre = float(rotation_error(res.transformation, pair.T_target_source))
-                rte = float(translation_error(res.transformation, pair.T_target_source)) / voxel
+                rre, rte = pose_errors(res.transformation, pair, voxel)
                 rows.append({"dataset": dataset, "band": band, "method": name, "pair": pair.name,
                              "overlap": pair.overlap, "rre": rre, "rte": rte, "time": dt,
-                             "ok": bool(rre < RRE_MAX and rte < RTE_MAX_VOXELS)})
+                             "ok": is_registered(rre, rte)})
     return groups, rows
 
 

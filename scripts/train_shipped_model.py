@@ -34,7 +34,7 @@ os.environ.setdefault("NUMBA_THREADING_LAYER", "omp")
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from _common import markdown_table, set_threads, write_report  # noqa: E402
+from _common import markdown_table, set_threads, write_report, write_text_atomic  # noqa: E402
 
 DATA = Path(os.environ.get("PCREG_DATA", "/work/shared/data"))
 TRAIN_SCANS = {
@@ -175,7 +175,7 @@ def main(argv=None) -> int:
             log["warm_start"] = _phases(parent)
             for ph in log["warm_start"]:
                 ph.pop("warm_start", None)
-        (args.export / "training_log.json").write_text(json.dumps(log, indent=1) + "\n")
+        write_text_atomic(args.export / "training_log.json", json.dumps(log, indent=1) + "\n")
         write_curve(log, args)
         print(f"exported epoch {ckpt['state']['epoch']} step {ckpt['state']['global_step']} to {args.export}")
         return 0

@@ -44,14 +44,12 @@ def validation_pairs(per_scan: int, synthetic: int, bands: list[str], max_rotati
 
 def evaluate(reg, groups) -> dict:
     """{(dataset, band): (MT-PCR successes, MT-PCR + ICP successes, pairs)}."""
-    from bench_accuracy import RRE_MAX, RTE_MAX_VOXELS
+    from bench_accuracy import is_registered, pose_errors
 
-    from pcreg.metrics import rotation_error, translation_error
     from pcreg.registration import ICPRegistrator
 
     def ok(T, pair, voxel):
-        return (rotation_error(T, pair.T_target_source) < RRE_MAX
-                and translation_error(T, pair.T_target_source) / voxel < RTE_MAX_VOXELS)
+        return is_registered(*pose_errors(T, pair, voxel))
 
     out = {}
     for key, items in groups.items():
