@@ -13,7 +13,8 @@ folder (config.json + weights.pt) plus ``training_log.json``.
 
 A new *phase* (other learning-rate settings, which a resumed run refuses) is a new ``--run`` folder that
 starts from exported weights (``--warm-start``) with changed ``--recipe`` entries; pass the same
-``--warm-start`` to ``--export`` so that the log and the curve keep every phase.
+``--warm-start`` to ``--export`` so that the log and the curve keep every phase. ``--pool K`` with new seeds
+draws every epoch's pairs afresh from K times as many (the default repeats the same pairs each epoch).
 
     .venv/bin/python scripts/train_shipped_model.py --run runs/cpu-small --hours 1.4
     .venv/bin/python scripts/train_shipped_model.py --run runs/cpu-small --export pcreg/weights/cpu-small
@@ -47,7 +48,7 @@ TRAIN_SCANS = {
 }
 SCAN_VOXEL = 1.0 / 80.0  # registration voxel of a diagonal-1 scan (as benchmarks/bench_classical.py)
 RECIPE = dict(epochs=23, lr=3e-4, weight_decay=1e-4, lr_step=2, lr_gamma=0.8, grad_clip=0.5, pretrain_epochs=1,
-              checkpoint_every=100, random_state=0)
+              checkpoint_every=100, random_state=0, max_steps_per_epoch=None)
 #: Changes of the code's training behaviour during the run of the shipped weights (step: what changed).
 RUN_CHANGES = {5000: "the 'cpu-small' loss preset weights the pose term 0.01 instead of 1 (LossConfig.pose_weight: "
                      "its gradient drowned the matching terms' under clipping; see docs/guide/losses.md)"}
@@ -76,13 +77,16 @@ class Concat:
         return self.parts[k][i - int(self.offsets[k])]
 
 
-def training_data(num_synthetic: int, num_scan: int, max_rotation: float):
+def training_data(num_synthetic: int, num_scan: int, max_rotation: float, *, pool: int = 1,
+                  synthetic_seed: int = 1, scan_seed: int = 2):
+    """The training pairs (``pool`` times the pairs of one epoch) and the trainer's validation pairs."""
     from pcreg.data import ScanPairs, SyntheticScenes
 
-    synthetic = SyntheticScenes(num_synthetic, overlap_range=(0.1, 0.9), max_rotation=max_rotation, random_state=1)
+    synthetic = SyntheticScenes(pool * num_synthetic, overlap_range=(0.1, 0.9), max_rotation=max_rotation,
+                                random_state=synthetic_seed)
     scans = {name: load_scan(DATA / rel) for name, rel in TRAIN_SCANS.items()}
-    scan_pairs = ScanPairs(scans, num_pairs=num_scan, overlap_range=(0.1, 0.9), voxel_size=SCAN_VOXEL,
-                           max_rotation=max_rotation, random_state=2)
+    scan_pairs = ScanPairs(scans, num_pairs=pool * num_scan, overlap_range=(0.1, 0.9), voxel_size=SCAN_VOXEL,
+                           max_rotation=max_rotation, random_state=scan_seed)
     validation = SyntheticScenes(24, overlap_range=(0.3, 0.9), max_rotation=max_rotation, random_state=11)
     return Concat(synthetic, scan_pairs), validation
 
@@ -110,7 +114,12 @@ def write_curve(log: dict, args) -> None:
         st = ph["state"]
         partial = f" + {st['position']} pairs" if st["position"] else ""
         start = "from scratch" if k == 1 else f"warm-started from the weights of phase {k - 1}"
+        data = ph.get("data", {})
+        pool, seeds = data.get("pool", 1), (data.get("synthetic_seed", 1), data.get("scan_seed", 2))
+        drawn = (f"each epoch's pairs drawn afresh from {pool} times as many" if pool > 1
+                 else "the same pairs every epoch")
         text.append(f"Phase {k} ({start}): {st['global_step']} steps ({st['epoch']} full epochs{partial}), "
+                    f"data seeds {seeds[0]} (synthetic) / {seeds[1]} (scans), {drawn}; "
                     f"recipe `{json.dumps(ph['recipe'])}`, exported by `{ph['command']}`.\n\n"
                     + "".join(f"Changed at step {s} of phase {k}: {v}.\n\n"
                               for s, v in ph.get("changes", {}).items()))
@@ -130,6 +139,10 @@ def main(argv=None) -> int:
     ap.add_argument("--num-synthetic", type=int, default=384)
     ap.add_argument("--num-scan", type=int, default=384)
     ap.add_argument("--max-rotation", type=float, default=60.0)
+    ap.add_argument("--pool", type=int, default=1,
+                    help="draw each epoch's pairs from POOL times as many (new pairs every epoch)")
+    ap.add_argument("--synthetic-seed", type=int, default=1, help="seed of the SyntheticScenes training pairs")
+    ap.add_argument("--scan-seed", type=int, default=2, help="seed of the ScanPairs training pairs")
     ap.add_argument("--export", type=Path, default=None, help="write the current weights there and exit")
     ap.add_argument("--threads", type=int, default=None, help="torch and numba threads (default: all cores)")
     ap.add_argument("--warm-start", type=Path, default=None,
@@ -140,7 +153,15 @@ def main(argv=None) -> int:
     unknown = sorted(set(args.recipe) - set(RECIPE))
     if unknown:
         ap.error(f"--recipe: unknown entries {unknown}; known: {sorted(RECIPE)}")
+    if args.pool < 1:
+        ap.error(f"--pool must be at least 1, got {args.pool}")
+    held_out = {11} | set(range(100, 400))  # trainer's validation; benchmark and validation-script seeds
+    for flag, seed in (("--synthetic-seed", args.synthetic_seed), ("--scan-seed", args.scan_seed)):
+        if seed in held_out:
+            ap.error(f"{flag} {seed} is a seed of held-out pairs (11, 100-399): pick another")
     recipe = {**RECIPE, **args.recipe}
+    if args.pool > 1:  # every epoch a new random subset of the pool, of the usual size
+        recipe["max_steps_per_epoch"] = args.num_synthetic + args.num_scan
 
     from pcreg.registration import MTPCRRegistrator
     from pcreg.training import CHECKPOINT_NAME, load_checkpoint
@@ -170,7 +191,9 @@ def main(argv=None) -> int:
                "state": {k: ckpt["state"][k] for k in ("epoch", "position", "global_step")},
                "history": ckpt["state"]["history"], "data": {"synthetic": args.num_synthetic, "scan": args.num_scan,
                                                              "max_rotation": args.max_rotation,
-                                                             "scans": sorted(TRAIN_SCANS)}}
+                                                             "scans": sorted(TRAIN_SCANS), "pool": args.pool,
+                                                             "synthetic_seed": args.synthetic_seed,
+                                                             "scan_seed": args.scan_seed}}
         if parent is not None:
             log["warm_start"] = _phases(parent)
             for ph in log["warm_start"]:
@@ -179,7 +202,8 @@ def main(argv=None) -> int:
         write_curve(log, args)
         print(f"exported epoch {ckpt['state']['epoch']} step {ckpt['state']['global_step']} to {args.export}")
         return 0
-    train, validation = training_data(args.num_synthetic, args.num_scan, args.max_rotation)
+    train, validation = training_data(args.num_synthetic, args.num_scan, args.max_rotation, pool=args.pool,
+                                      synthetic_seed=args.synthetic_seed, scan_seed=args.scan_seed)
     t0 = time.time()
     reg.fit(train, validation=validation, resume=True)
     for rec in reg.history_:
