@@ -177,6 +177,9 @@ def main(argv=None) -> int:
         ckpt = load_checkpoint(args.run / CHECKPOINT_NAME)
         # the run's own settings (the checkpoint's; it does not store checkpoint_every)
         run_recipe = {**recipe, **{k: v for k, v in ckpt["recipe"].items() if k in RECIPE}}
+        if run_recipe["max_steps_per_epoch"] != recipe["max_steps_per_epoch"]:  # the log records args' data
+            ap.error(f"the run drew {run_recipe['max_steps_per_epoch'] or 'all'} pairs per epoch, these arguments "
+                     f"{recipe['max_steps_per_epoch'] or 'all'}: pass the run's --pool, --num-synthetic, --num-scan")
         reg = MTPCRRegistrator(MTPCRConfig.preset("cpu-small").to_dict(), verbose=0, **run_recipe)
         model = reg._new_model()
         model.load_state_dict(ckpt["model"])
