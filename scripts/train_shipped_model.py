@@ -155,12 +155,14 @@ def main(argv=None) -> int:
         ap.error(f"--recipe: unknown entries {unknown}; known: {sorted(RECIPE)}")
     if args.pool < 1:
         ap.error(f"--pool must be at least 1, got {args.pool}")
-    held_out = {11} | set(range(100, 400))  # trainer's validation; benchmark and validation-script seeds
+    # seeds of pairs never trained on: the trainer's validation (11) and validate_shipped_model.py's 10-30 %
+    # scenes (12); bench_accuracy.make_pairs' test seeds (100+, 200+) and its validation crops (300+)
+    held_out = {11, 12} | set(range(100, 400))
     for flag, seed in (("--synthetic-seed", args.synthetic_seed), ("--scan-seed", args.scan_seed)):
         if seed in held_out:
-            ap.error(f"{flag} {seed} is a seed of held-out pairs (11, 100-399): pick another")
+            ap.error(f"{flag} {seed} is a seed of held-out pairs (11, 12, 100-399): pick another")
     recipe = {**RECIPE, **args.recipe}
-    if args.pool > 1:  # every epoch a new random subset of the pool, of the usual size
+    if args.pool > 1 and "max_steps_per_epoch" not in args.recipe:  # a new subset of the pool, the usual size
         recipe["max_steps_per_epoch"] = args.num_synthetic + args.num_scan
 
     from pcreg.registration import MTPCRRegistrator
