@@ -75,15 +75,21 @@ def main(argv=None) -> int:
     ap.add_argument("--bands", nargs="+", default=["30-90 %"], choices=["30-90 %", "10-30 %"])
     ap.add_argument("--max-rotation", type=float, default=60.0)
     ap.add_argument("--threads", type=int, default=1, help="torch and numba threads (default 1)")
+    ap.add_argument("--pose-hypotheses", type=int, default=None,
+                    help="override MTPCRConfig.pose_hypotheses (0: CAST's single weighted SVD)")
     args = ap.parse_args(argv)
     if args.per_scan < 1 or args.synthetic < 1:
         ap.error("--per-scan and --synthetic must be >= 1")
+    if args.pose_hypotheses is not None and args.pose_hypotheses < 0:
+        ap.error("--pose-hypotheses must be >= 0")
 
     set_threads(args.threads)
     from pcreg.registration import MTPCRRegistrator, load
     from pcreg.training import load_checkpoint
 
     reg = load(args.weights) if args.weights is not None else MTPCRRegistrator.from_pretrained("cpu-small", verbose=0)
+    if args.pose_hypotheses is not None:
+        reg.model_.config = reg.model_.config.replace(pose_hypotheses=args.pose_hypotheses)
     groups = validation_pairs(args.per_scan, args.synthetic, args.bands, args.max_rotation)
     models = [(str(args.weights or "shipped cpu-small"), None)] if not args.checkpoint else \
         [(str(c), c) for c in args.checkpoint]

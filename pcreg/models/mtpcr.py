@@ -108,7 +108,13 @@ class MTPCRConfig:
         patch_k: source keypoint candidates per kept target keypoint (16 / 24).
         filter_sigma: distance scale of the compatibility-graph outlier filter (0.1 m / 1.0 m).
         filter_layers: layers of the outlier filter (3).
-        local_matching_radius: radius of the fine stage (0.15 m / 0.75 m).
+        local_matching_radius: radius of the fine stage (0.15 m / 0.75 m); also the inlier bound of the pose
+            hypotheses.
+        pose_hypotheses: at inference, the initial pose is chosen among this many candidates from
+            :func:`pcreg.solvers.local_hypotheses` (local solves over ``hypothesis_neighbors`` keypoint
+            correspondences, plus the global one) by the overlap of the dense points under each; 0 keeps
+            CAST's single weighted SVD, which training always uses.
+        hypothesis_neighbors: keypoint correspondences per local hypothesis (16).
         fine_descriptor_dim: width of the dense descriptors (32).
         fine_k: target neighbours of each dense source point (6).
         pretrain_feat_epochs: teacher-forced first epochs without pose loss (1 / 10).
@@ -157,6 +163,8 @@ class MTPCRConfig:
     filter_sigma: float = 0.1
     filter_layers: int = 3
     local_matching_radius: float = 0.15
+    pose_hypotheses: int = 24
+    hypothesis_neighbors: int = 16
     fine_descriptor_dim: int = 32
     fine_k: int = 6
     pretrain_feat_epochs: int = 1
@@ -207,6 +215,10 @@ class MTPCRConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or not math.isfinite(v):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        for name, low in (("pose_hypotheses", 0), ("hypothesis_neighbors", 3)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"{name} must be an int >= {low}, got {v!r}")
         if self.max_points is not None and (not isinstance(self.max_points, int) or self.max_points < 16):
             raise ValueError(f"max_points must be None or an int >= 16, got {self.max_points!r}")
         if self.hidden_dim % self.num_heads:
@@ -593,6 +605,9 @@ class MTPCR(nn.Module):
         T0 = _weighted_svd(virtual, anchors, inlier_w) if len(kidx) >= 3 else None
         if T0 is None:
             converged, T0 = False, eye
+        elif not self.training and cfg.pose_hypotheses > 0 and len(kidx) >= cfg.hypothesis_neighbors:
+            T0 = self._verified_hypothesis(virtual.detach(), anchors.detach(), inlier_w.detach(), s_de.detach(),
+                                           t_de.detach()).to(dtype)
 
         # fine registration
         with torch.no_grad():
@@ -618,6 +633,28 @@ class MTPCR(nn.Module):
             matching_logits=matches.matching_logits, virtual_points=virtual, inlier_logits=inlier_logits,
             inlier_weights=inlier_w, dense_source=s_de, dense_target=dense_tgt, dense_weights=dense_w, info=info,
         )
+
+    @torch.no_grad()
+    def _verified_hypothesis(self, virtual: Tensor, anchors: Tensor, weights: Tensor, s_de: Tensor,
+                             t_de: Tensor) -> Tensor:
+        """The candidate pose (4, 4) under which most dense source points (S, 3) land near dense target points.
+
+        Candidates: :func:`pcreg.solvers.local_hypotheses` over the weighted keypoint correspondences (K, 3),
+        inlier bound ``local_matching_radius``. Overlap: the fraction of source points with a target point
+        within twice the input voxel (the dense level's spacing); ties go to the better correspondence score.
+        """
+        from ..ops import KDTree
+        from ..solvers import local_hypotheses
+
+        cfg = self.config
+        hyp = local_hypotheses(virtual, anchors, weights, inlier_threshold=cfg.local_matching_radius,
+                               neighbors=cfg.hypothesis_neighbors, num_hypotheses=cfg.pose_hypotheses)
+        T = hyp.transformations  # (H, 4, 4) float64, best score first
+        src = s_de.to(T.dtype)
+        moved = (src[None] @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]).reshape(-1, 3)
+        dist = KDTree(t_de).knn(moved, 1).distances.reshape(T.shape[0], -1)
+        overlap = (dist < 2.0 * cfg.voxel_size).sum(1)
+        return T[int(torch.argmax(overlap))]  # argmax: the first maximum
 
     def _overlap(self, feats: Tensor, compat: Tensor) -> Tensor:
         x = torch.cat([feats, compat.to(feats.dtype)], dim=1)

@@ -151,6 +151,8 @@ def test_config_json_round_trip():
     (dict(local_matching_radius=0.0), "local_matching_radius"),
     (dict(seed_criterion="middle"), "seed_criterion"),
     (dict(max_points=3), "max_points"),
+    (dict(pose_hypotheses=-1), "pose_hypotheses"),
+    (dict(hypothesis_neighbors=2), "hypothesis_neighbors"),
     (dict(bogus=1), "bogus"),
 ])
 def test_bad_configs_name_the_field(changes, match):
@@ -229,3 +231,31 @@ def test_forward_on_a_synthetic_scene_pair():
     assert out.inlier_weights.shape == (len(out.keypoint_indices),)
     mask = model.teacher_mask(inputs, pair.T_target_source)
     assert bool(mask.any())  # the pair overlaps: true node pairs exist for the losses
+
+
+def test_pose_hypotheses_choose_the_initial_pose_at_inference_only():
+    """0 keeps CAST's weighted SVD; >0 picks one of local_hypotheses' candidates, only in eval mode."""
+    from pcreg.models.mtpcr import _weighted_svd
+    from pcreg.solvers import local_hypotheses
+
+    src, tgt, _ = _toy_pair(seed=4)
+    torch.manual_seed(0)
+    model = MTPCR(MTPCRConfig.preset("cpu-small", **SMALL)).eval()
+    inputs = model.preprocess(src, tgt)
+    with torch.no_grad():
+        out = model(inputs)
+        model.config = model.config.replace(pose_hypotheses=0)
+        plain = model(inputs)
+    cfg = model.config
+    svd = _weighted_svd(plain.virtual_points, plain.anchor_points, plain.inlier_weights)
+    assert torch.allclose(plain.initial_transform, svd)
+    cands = local_hypotheses(out.virtual_points, out.anchor_points, out.inlier_weights,
+                             inlier_threshold=cfg.local_matching_radius, neighbors=cfg.hypothesis_neighbors,
+                             num_hypotheses=24).transformations
+    assert len(out.keypoint_indices) >= cfg.hypothesis_neighbors
+    assert min(float((out.initial_transform.double() - c).abs().max()) for c in cands) < 1e-5
+    model.config = model.config.replace(pose_hypotheses=24)
+    model.train()
+    trained = model(inputs)  # training mode: always the differentiable weighted SVD
+    assert torch.allclose(trained.initial_transform,
+                          _weighted_svd(trained.virtual_points, trained.anchor_points, trained.inlier_weights))
