@@ -605,7 +605,7 @@ class MTPCR(nn.Module):
         T0 = _weighted_svd(virtual, anchors, inlier_w) if len(kidx) >= 3 else None
         if T0 is None:
             converged, T0 = False, eye
-        elif not self.training and cfg.pose_hypotheses > 0 and len(kidx) >= cfg.hypothesis_neighbors:
+        elif not self.training and cfg.pose_hypotheses > 0:
             T0 = self._verified_hypothesis(virtual.detach(), anchors.detach(), inlier_w.detach(), s_de.detach(),
                                            t_de.detach()).to(dtype)
 

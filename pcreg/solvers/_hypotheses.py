@@ -37,7 +37,7 @@ def _scores(src: np.ndarray, tgt: np.ndarray, w: np.ndarray, T: np.ndarray, thr:
     step = max(1, _SCORE_CHUNK // max(1, src.shape[0]))
     for a in range(0, T.shape[0], step):
         Tb = T[a:a + step]
-        moved = np.einsum("hij,kj->hki", Tb[:, :3, :3], src) + Tb[:, None, :3, 3]
+        moved = src @ Tb[:, :3, :3].transpose(0, 2, 1) + Tb[:, None, :3, 3]
         inside = ((moved - tgt) ** 2).sum(-1) < thr * thr
         out[a:a + step] = inside @ w
     return out
@@ -156,19 +156,23 @@ def local_hypotheses(
     scores = _scores(src, tgt, w, T, thr)
     top = np.argsort(-scores, kind="stable")[:num_hypotheses]
     T, scores = T[top], scores[top]
-    for h in range(T.shape[0]):
-        for _ in range(refine_iterations):
-            resid = ((src @ T[h, :3, :3].T + T[h, :3, 3] - tgt) ** 2).sum(-1)
-            wi = w * (resid < thr * thr)
-            if not _solvable(src[None], tgt[None], wi[None])[0]:
-                break
-            T_new = _kabsch_numpy(src[None], tgt[None], wi[None])
-            s_new = _scores(src, tgt, w, T_new, thr)[0]
-            if s_new < scores[h]:
-                break
-            done = np.allclose(T_new[0], T[h], rtol=0.0, atol=1e-12)
-            T[h], scores[h] = T_new[0], s_new
-            if done:
-                break
+    active = np.ones(T.shape[0], dtype=bool)  # refined together; a candidate stops at its first rejected refit
+    for _ in range(refine_iterations):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        Ti = T[idx]
+        moved = src @ Ti[:, :3, :3].transpose(0, 2, 1) + Ti[:, None, :3, 3]
+        wi = w * (((moved - tgt) ** 2).sum(-1) < thr * thr)  # (h, K) inlier weights
+        ok = _solvable(np.broadcast_to(src, (idx.size, K, 3)), np.broadcast_to(tgt, (idx.size, K, 3)), wi)
+        T_new = np.empty_like(Ti)
+        T_new[ok] = _kabsch_numpy(np.broadcast_to(src, (int(ok.sum()), K, 3)),
+                                  np.broadcast_to(tgt, (int(ok.sum()), K, 3)), wi[ok])
+        s_new = np.full(idx.size, -np.inf)
+        s_new[ok] = _scores(src, tgt, w, T_new[ok], thr)
+        keep = s_new >= scores[idx]
+        moved_on = keep & ~np.all(np.isclose(T_new, Ti, rtol=0.0, atol=1e-12), axis=(1, 2))
+        T[idx[keep]], scores[idx[keep]] = T_new[keep], s_new[keep]
+        active[idx[~moved_on]] = False
     order = np.argsort(-scores, kind="stable")
     return PoseHypotheses(transformations=kind.wrap(T[order]), scores=kind.wrap(scores[order]))

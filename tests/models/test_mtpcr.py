@@ -252,7 +252,6 @@ def test_pose_hypotheses_choose_the_initial_pose_at_inference_only():
     cands = local_hypotheses(out.virtual_points, out.anchor_points, out.inlier_weights,
                              inlier_threshold=cfg.local_matching_radius, neighbors=cfg.hypothesis_neighbors,
                              num_hypotheses=24).transformations
-    assert len(out.keypoint_indices) >= cfg.hypothesis_neighbors
     assert min(float((out.initial_transform.double() - c).abs().max()) for c in cands) < 1e-5
     model.config = model.config.replace(pose_hypotheses=24)
     model.train()
