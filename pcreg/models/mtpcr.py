@@ -606,8 +606,9 @@ class MTPCR(nn.Module):
         if T0 is None:
             converged, T0 = False, eye
         elif not self.training and cfg.pose_hypotheses > 0:
-            T0 = self._verified_hypothesis(virtual.detach(), anchors.detach(), inlier_w.detach(), s_de.detach(),
-                                           t_de.detach()).to(dtype)
+            chosen = self._verified_hypothesis(virtual.detach(), anchors.detach(), inlier_w.detach(),
+                                               s_de.detach(), t_de.detach())
+            T0 = T0 if chosen is None else chosen.to(dtype)
 
         # fine registration
         with torch.no_grad():
@@ -636,8 +637,10 @@ class MTPCR(nn.Module):
 
     @torch.no_grad()
     def _verified_hypothesis(self, virtual: Tensor, anchors: Tensor, weights: Tensor, s_de: Tensor,
-                             t_de: Tensor) -> Tensor:
+                             t_de: Tensor) -> Tensor | None:
         """The candidate pose (4, 4) under which most dense source points (S, 3) land near dense target points.
+
+        None when no local group nor the global one determines a rotation (the caller keeps its SVD).
 
         Candidates: :func:`pcreg.solvers.local_hypotheses` over the weighted keypoint correspondences (K, 3),
         inlier bound ``local_matching_radius``. Overlap: the fraction of source points with a target point
@@ -647,8 +650,11 @@ class MTPCR(nn.Module):
         from ..solvers import local_hypotheses
 
         cfg = self.config
-        hyp = local_hypotheses(virtual, anchors, weights, inlier_threshold=cfg.local_matching_radius,
-                               neighbors=cfg.hypothesis_neighbors, num_hypotheses=cfg.pose_hypotheses)
+        try:
+            hyp = local_hypotheses(virtual, anchors, weights, inlier_threshold=cfg.local_matching_radius,
+                                   neighbors=cfg.hypothesis_neighbors, num_hypotheses=cfg.pose_hypotheses)
+        except ValueError:  # no group determines a rotation: keep the one weighted SVD
+            return None
         T = hyp.transformations  # (H, 4, 4) float64, best score first
         src = s_de.to(T.dtype)
         moved = (src[None] @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]).reshape(-1, 3)
