@@ -149,7 +149,17 @@ def main(argv=None) -> int:
                     help="start a new phase (a new --run folder) from these exported weights")
     ap.add_argument("--recipe", type=json.loads, default={},
                     help="JSON of RECIPE entries to change for this run, e.g. '{\"lr\": 2e-4}'")
+    ap.add_argument("--change", action="append", default=[], metavar="STEP=TEXT",
+                    help="with --export: record that the run's data or recipe changed at STEP (repeatable)")
     args = ap.parse_args(argv)
+    changes = {}
+    for item in args.change:
+        step, sep, text = item.partition("=")
+        if not sep or not step.strip().isdigit() or not text.strip():
+            ap.error(f"--change must be STEP=TEXT with an integer step, got {item!r}")
+        changes[int(step)] = text.strip()
+    if changes and args.export is None:
+        ap.error("--change only annotates an --export")
     unknown = sorted(set(args.recipe) - set(RECIPE))
     if unknown:
         ap.error(f"--recipe: unknown entries {unknown}; known: {sorted(RECIPE)}")
@@ -192,7 +202,8 @@ def main(argv=None) -> int:
             parent = json.loads((args.warm_start / "training_log.json").read_text())
         reg.save(args.export)
         log = {"command": "python scripts/train_shipped_model.py " + " ".join(sys.argv[1:] if argv is None else argv),
-               "recipe": run_recipe, "changes": {str(k): v for k, v in RUN_CHANGES.items()} if parent is None else {},
+               "recipe": run_recipe,
+               "changes": {str(k): v for k, v in sorted({**(RUN_CHANGES if parent is None else {}), **changes}.items())},
                "state": {k: ckpt["state"][k] for k in ("epoch", "position", "global_step")},
                "history": ckpt["state"]["history"], "data": {"synthetic": args.num_synthetic, "scan": args.num_scan,
                                                              "max_rotation": args.max_rotation,
