@@ -165,6 +165,7 @@ def main(argv=None) -> int:
     base = dict(BASE_OVERRIDES, max_points=QUICK_MAX_POINTS) if args.quick else dict(BASE_OVERRIDES)
     set_threads(args.threads)
     from pcreg.data import SyntheticScenes
+    from pcreg.models import MTPCRConfig
 
     t0 = time.perf_counter()
     train = list(SyntheticScenes(per_epoch, random_state=TRAIN_SEED, **DATA))
@@ -199,7 +200,9 @@ def main(argv=None) -> int:
         f"Trained on the first {per_epoch} pairs of `SyntheticScenes(random_state={TRAIN_SEED}, "
         f"overlap_range=(0.3, 0.9), max_rotation=30)` (synthetic indoor rooms seen by two virtual depth "
         f"cameras, metres, 2.5 cm voxels; {int(sizes.min())}-{int(sizes.max())} points per cloud); evaluated "
-        f"on {len(test)} held-out pairs of the same generator with `random_state={EVAL_SEED}`.",
+        f"on {len(test)} held-out pairs of the same generator with `random_state={EVAL_SEED}`, with the "
+        f"preset's inference (initial pose chosen among "
+        f"{MTPCRConfig.preset('cpu-small', **base).pose_hypotheses} pose hypotheses, `pose_hypotheses`).",
         "",
         f"PIR: coarse node correspondences within {PIR_RADIUS} m under the ground truth; IR: keypoint "
         f"correspondences with residual < {IR_THRESHOLD} m among the {IR_TOP_K} with the highest inlier "
