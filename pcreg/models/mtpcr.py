@@ -35,7 +35,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -251,6 +251,16 @@ class MTPCRConfig:
         if unknown:
             raise ValueError(f"unknown MTPCRConfig field(s) {unknown}")
         return dataclasses.replace(self, **changes)
+
+    #: fields that change only inference (eval mode), never a training step: a run may resume across them
+    INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = ("pose_hypotheses", "hypothesis_neighbors")
+
+    def training_fields(self) -> dict[str, Any]:
+        """:meth:`to_dict` without :attr:`INFERENCE_FIELDS`: what must match for a training run to resume."""
+        d = self.to_dict()
+        for name in self.INFERENCE_FIELDS:
+            d.pop(name)
+        return d
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (:meth:`from_dict` inverts it)."""

@@ -222,9 +222,15 @@ class Trainer:
             logger.info("no checkpoint at %s: starting a new run", path)
             return
         ckpt = load_checkpoint(path)
-        if ckpt.get("config") != self.config.to_dict():
-            raise ValueError(f"the checkpoint {str(path)!r} was written for another model configuration; "
-                             "use the same config (or another checkpoint_dir)")
+        mine = self.config.training_fields()
+        try:  # fields added since the checkpoint was written take their defaults; inference-only ones may differ
+            saved = type(self.config).from_dict(ckpt.get("config") or {}).training_fields()
+        except (TypeError, ValueError):
+            saved = {}
+        if saved != mine:
+            diff = sorted(k for k in mine if saved.get(k) != mine[k]) if saved else "unreadable"
+            raise ValueError(f"the checkpoint {str(path)!r} was written for another model configuration "
+                             f"(differs in {diff}); use the same config (or another checkpoint_dir)")
         recipe = dict(ckpt.get("recipe", {}))
         mine = self._recipe()
         recipe.pop("epochs", None)

@@ -258,3 +258,11 @@ def test_pose_hypotheses_choose_the_initial_pose_at_inference_only():
     trained = model(inputs)  # training mode: always the differentiable weighted SVD
     assert torch.allclose(trained.initial_transform,
                           _weighted_svd(trained.virtual_points, trained.anchor_points, trained.inlier_weights))
+
+
+def test_training_fields_leave_out_inference_only_fields():
+    cfg = MTPCRConfig.preset("cpu-small")
+    fields = cfg.training_fields()
+    assert set(cfg.to_dict()) - set(fields) == set(MTPCRConfig.INFERENCE_FIELDS)
+    assert cfg.replace(pose_hypotheses=0).training_fields() == fields
+    assert cfg.replace(fine_k=4).training_fields() != fields

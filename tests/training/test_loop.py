@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from pcreg.training import CHECKPOINT_NAME, Trainer, load_checkpoint
+from pcreg.models import MTPCRConfig
+from pcreg.training import CHECKPOINT_NAME, Trainer, load_checkpoint, save_checkpoint
 from pcreg.training import loop as loop_mod
 
 from ._toy import flat_weights, toy_config, toy_model
@@ -85,8 +86,20 @@ def test_checkpoint_content(one_step_run):
 def test_resume_with_other_config_raises(one_step_run, toy_pairs):
     other = toy_model(0, toy_config().replace(coarse_dim=32))
     trainer = Trainer(other, epochs=1, max_steps_per_epoch=1, checkpoint_dir=one_step_run, verbose=0)
-    with pytest.raises(ValueError, match="another model configuration"):
+    with pytest.raises(ValueError, match=r"another model configuration \(differs in \['coarse_dim'\]\)"):
         trainer.fit(toy_pairs, resume=True)
+
+
+def test_resume_across_inference_only_fields_and_older_configs(one_step_run, toy_pairs, tmp_path):
+    """pose_hypotheses never touches a training step; a config saved before a field existed takes its default."""
+    ckpt = load_checkpoint(one_step_run / CHECKPOINT_NAME)
+    for name in MTPCRConfig.INFERENCE_FIELDS:  # as written before these fields existed
+        del ckpt["config"][name]
+    save_checkpoint(ckpt, tmp_path / CHECKPOINT_NAME)
+    model = toy_model(0, toy_config().replace(pose_hypotheses=0))
+    trainer = Trainer(model, epochs=1, max_steps_per_epoch=1, checkpoint_dir=tmp_path, verbose=0)
+    history = trainer.fit(toy_pairs, resume=True)  # the finished run resumes to itself
+    assert len(history) == 1 and trainer.state.global_step == 1
 
 
 def test_resume_with_other_recipe_raises(one_step_run, toy_pairs):
