@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -201,7 +202,7 @@ def main(argv=None) -> int:
         if args.warm_start is not None:  # read before saving: the export may replace the warm-start folder
             parent = json.loads((args.warm_start / "training_log.json").read_text())
         reg.save(args.export)
-        log = {"command": "python scripts/train_shipped_model.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        log = {"command": "python scripts/train_shipped_model.py " + shlex.join(sys.argv[1:] if argv is None else argv),
                "recipe": run_recipe,
                "changes": {str(k): v for k, v in sorted({**(RUN_CHANGES if parent is None else {}), **changes}.items())},
                "state": {k: ckpt["state"][k] for k in ("epoch", "position", "global_step")},
