@@ -52,7 +52,7 @@ class TrainingState:
         position: pairs of the current epoch's order already used by this rank.
         global_step: optimisation steps taken so far.
         history: one dict per finished epoch (mean loss terms, validation recall, seconds).
-        running: sums of the loss terms of the current epoch and their count.
+        running: sums of the loss terms of the current epoch, their count and the step time so far.
     """
 
     epoch: int = 0
@@ -342,7 +342,8 @@ class Trainer:
 
         Returns:
             The history: one dict per finished epoch (mean loss terms and ``total``, ``epoch``, ``steps``,
-            ``lr``, ``seconds``, ``teacher_forced``, and ``val_recall`` / ``val_rre_median`` /
+            ``lr``, ``seconds`` (the epoch's training-step time, summed over the chunks of a resumed run),
+            ``teacher_forced``, and ``val_recall`` / ``val_rre_median`` /
             ``val_rte_median`` with ``validation``).
 
         Raises:
@@ -378,14 +379,16 @@ class Trainer:
 
                 bar = tqdm(total=len(mine), initial=st.position, desc=f"epoch {st.epoch + 1}/{self.epochs}",
                            unit="pair", leave=False)
-            t_epoch = time.perf_counter()
             while st.position < len(mine):
+                t_step = time.perf_counter()
                 terms = self._step(net, train, mine, st.position, teacher)
                 st.position += 1
                 st.global_step += 1
                 for k, v in terms.items():
                     st.running[k] = st.running.get(k, 0.0) + (v if math.isfinite(v) else 0.0)
                 st.running["_count"] = st.running.get("_count", 0.0) + 1
+                # the epoch's step time, carried by the checkpoint across a kill and resume
+                st.running["_seconds"] = st.running.get("_seconds", 0.0) + time.perf_counter() - t_step
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(loss=f"{terms['total']:.3f}", teacher=teacher)
@@ -402,9 +405,10 @@ class Trainer:
             if bar is not None:
                 bar.close()
             count = max(st.running.pop("_count", 1.0), 1.0)
+            seconds = st.running.pop("_seconds", 0.0)
             record = {k: st.running.get(k, 0.0) / count for k in (*LOSS_TERMS, "total")}
             record.update(epoch=float(st.epoch + 1), steps=float(st.global_step), lr=self.optimizer.param_groups[0]["lr"],
-                          seconds=time.perf_counter() - t_epoch, teacher_forced=float(teacher))
+                          seconds=seconds, teacher_forced=float(teacher))
             if validation is not None and rank == 0:
                 record.update(self.validate(validation))
             with warnings.catch_warnings():  # a run resumed at an epoch end has not stepped the optimizer yet

@@ -49,6 +49,8 @@ def test_resume_is_exact(toy_pairs, tmp_path, monkeypatch):
     monkeypatch.undo()
     saved = load_checkpoint(tmp_path / "b" / CHECKPOINT_NAME)["state"]
     assert (saved["epoch"], saved["position"], saved["global_step"]) == (1, 1, 4)
+    before_kill = saved["running"]["_seconds"]  # the time of epoch 2's first step
+    assert before_kill > 0
 
     # ... continued in a "new process" (fresh model) for one step with a tiny max_time, then to the end
     chunk = Trainer(toy_model(123), checkpoint_dir=tmp_path / "b", max_time=1e-9, **RECIPE)
@@ -60,6 +62,7 @@ def test_resume_is_exact(toy_pairs, tmp_path, monkeypatch):
     assert not last.stopped_early and last.state.global_step == 6
     assert _same_state(model, full)
     assert _without_seconds(history) == _without_seconds(ref_history)
+    assert history[1]["seconds"] > before_kill  # the epoch's time adds up over its three chunks
     # a finished run resumes to itself
     again = Trainer(toy_model(7), checkpoint_dir=tmp_path / "b", **RECIPE)
     assert _without_seconds(again.fit(toy_pairs, resume=True)) == _without_seconds(ref_history)
