@@ -29,6 +29,12 @@ class ArrayKind:
     torch: bool = False
     device: Any = None
 
+    @classmethod
+    def of(cls, *arrays: Any) -> ArrayKind:
+        """The kind of the first tensor among ``arrays`` (None entries allowed), numpy when there is none."""
+        first = next((x for x in arrays if is_tensor(x)), None)
+        return cls(torch=True, device=first.device) if first is not None else cls()
+
     def wrap(self, array: np.ndarray):
         """Return ``array`` as the kind recorded here (a tensor on the same device, or numpy as is)."""
         if not self.torch:

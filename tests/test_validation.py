@@ -123,3 +123,11 @@ def test_check_same_device():
     if torch.cuda.is_available():
         with pytest.raises(ValueError, match="one device"):
             check_same_device(a=torch.zeros(1), b=torch.zeros(1, device="cuda"))
+
+
+def test_array_kind_of_takes_the_first_tensor():
+    from pcreg._array import ArrayKind
+
+    assert ArrayKind.of(np.zeros(3), None) == ArrayKind()
+    assert ArrayKind.of(None, np.zeros(3), torch.zeros(3)) == ArrayKind(torch=True, device=torch.device("cpu"))
+    assert isinstance(ArrayKind.of(torch.zeros(1)).wrap(np.ones(2)), torch.Tensor)

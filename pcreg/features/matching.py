@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from .._array import ArrayKind, is_tensor, to_numpy
+from .._array import ArrayKind, to_numpy
 from ..validation import check_array, check_same_device, check_scalar
 
 __all__ = ["mutual_matches"]
@@ -103,8 +103,7 @@ def mutual_matches(
         [[0, 1], [1, 0]]
     """
     check_same_device(features_source=features_source, features_target=features_target)
-    first = next((x for x in (features_source, features_target) if is_tensor(x)), None)
-    kind = ArrayKind(torch=True, device=first.device) if first is not None else ArrayKind()
+    kind = ArrayKind.of(features_source, features_target)
     fs = _check_descriptors(features_source, "features_source")
     ft = _check_descriptors(features_target, "features_target")
     if fs.shape[1] != ft.shape[1]:

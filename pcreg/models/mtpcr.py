@@ -204,21 +204,19 @@ class MTPCRConfig:
             raise ValueError(f"orders must be a non-empty list of {sorted(ORDERS)}, got {list(self.orders)}")
         if self.seed_criterion not in ("above", "below"):
             raise ValueError(f"seed_criterion must be 'above' or 'below', got {self.seed_criterion!r}")
-        for name in ("hidden_dim", "num_heads", "num_blocks", "depth", "num_seeds", "spot_neighbors", "spot_k",
-                     "angle_k", "group_norm", "coarse_dim", "detector_k", "keypoint_embed_dim", "descriptor_dim",
-                     "patch_k", "filter_layers", "fine_descriptor_dim", "fine_k"):
+        positive = ("hidden_dim", "num_heads", "num_blocks", "depth", "num_seeds", "spot_neighbors", "spot_k",
+                    "angle_k", "group_norm", "coarse_dim", "detector_k", "keypoint_embed_dim", "descriptor_dim",
+                    "patch_k", "filter_layers", "fine_descriptor_dim", "fine_k")
+        for name, low in (*((n, 1) for n in positive), ("pose_hypotheses", 0), ("hypothesis_neighbors", 3)):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be a positive int, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                what = "a positive int" if low == 1 else f"an int >= {low}"
+                raise ValueError(f"{name} must be {what}, got {v!r}")
         for name in ("sigma_c", "sigma_d", "sigma_a", "keypoint_node_radius", "filter_sigma",
                      "local_matching_radius"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or not math.isfinite(v):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        for name, low in (("pose_hypotheses", 0), ("hypothesis_neighbors", 3)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ValueError(f"{name} must be an int >= {low}, got {v!r}")
         if self.max_points is not None and (not isinstance(self.max_points, int) or self.max_points < 16):
             raise ValueError(f"max_points must be None or an int >= 16, got {self.max_points!r}")
         if self.hidden_dim % self.num_heads:
@@ -656,6 +654,7 @@ class MTPCR(nn.Module):
         inlier bound ``local_matching_radius``. Overlap: the fraction of source points with a target point
         within twice the input voxel (the dense level's spacing); ties go to the better correspondence score.
         """
+        from ..geometry import apply_transform
         from ..ops import KDTree
         from ..solvers import local_hypotheses
 
@@ -666,8 +665,7 @@ class MTPCR(nn.Module):
         except ValueError:  # no group determines a rotation: keep the one weighted SVD
             return None
         T = hyp.transformations  # (H, 4, 4) float64, best score first
-        src = s_de.to(T.dtype)
-        moved = (src[None] @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]).reshape(-1, 3)
+        moved = apply_transform(s_de.to(T.dtype), T).reshape(-1, 3)  # (H * S, 3)
         dist = KDTree(t_de).knn(moved, 1).distances.reshape(T.shape[0], -1)
         overlap = (dist < 2.0 * cfg.voxel_size).sum(1)
         return T[int(torch.argmax(overlap))]  # argmax: the first maximum

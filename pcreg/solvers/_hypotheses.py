@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from .._array import ArrayKind, is_tensor, to_numpy
+from .._array import ArrayKind, to_numpy
 from ..validation import check_points, check_same_device, check_scalar, check_weights
 from ._kabsch import _degeneracy, _kabsch_numpy, _singular_values
 
@@ -31,15 +31,18 @@ class PoseHypotheses:
     scores: Any
 
 
+def _inliers(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, thr: float) -> np.ndarray:
+    """(H, K) True where pair k (source (K, 3), target (K, 3)) is within ``thr`` under transform h (H, 4, 4)."""
+    moved = src @ T[:, :3, :3].transpose(0, 2, 1) + T[:, None, :3, 3]
+    return ((moved - tgt) ** 2).sum(-1) < thr * thr
+
+
 def _scores(src: np.ndarray, tgt: np.ndarray, w: np.ndarray, T: np.ndarray, thr: float) -> np.ndarray:
-    """Weighted inlier count (H,) of each transform T (H, 4, 4) over the pairs (K, 3), (K, 3), weights (K,)."""
+    """Weighted inlier count (H,) of each transform T (H, 4, 4) over the pairs, weights (K,); chunked."""
     out = np.empty(T.shape[0])
     step = max(1, _SCORE_CHUNK // max(1, src.shape[0]))
     for a in range(0, T.shape[0], step):
-        Tb = T[a:a + step]
-        moved = src @ Tb[:, :3, :3].transpose(0, 2, 1) + Tb[:, None, :3, 3]
-        inside = ((moved - tgt) ** 2).sum(-1) < thr * thr
-        out[a:a + step] = inside @ w
+        out[a:a + step] = _inliers(src, tgt, T[a:a + step], thr) @ w
     return out
 
 
@@ -122,8 +125,7 @@ def local_hypotheses(
         (120.0, True)
     """
     check_same_device(source=source, target=target, weights=weights)
-    first = next((x for x in (source, target, weights) if is_tensor(x)), None)
-    kind = ArrayKind(torch=True, device=first.device) if first is not None else ArrayKind()
+    kind = ArrayKind.of(source, target, weights)
     src = check_points(to_numpy(source)[0], "source", min_points=3).astype(np.float64)
     tgt = check_points(to_numpy(target)[0], "target", min_points=3).astype(np.float64)
     if src.shape != tgt.shape:
@@ -156,23 +158,24 @@ def local_hypotheses(
     scores = _scores(src, tgt, w, T, thr)
     top = np.argsort(-scores, kind="stable")[:num_hypotheses]
     T, scores = T[top], scores[top]
+    inside = _inliers(src, tgt, T, thr)  # (H, K), kept in step with T and scores
     active = np.ones(T.shape[0], dtype=bool)  # refined together; a candidate stops at its first rejected refit
     for _ in range(refine_iterations):
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
         Ti = T[idx]
-        moved = src @ Ti[:, :3, :3].transpose(0, 2, 1) + Ti[:, None, :3, 3]
-        wi = w * (((moved - tgt) ** 2).sum(-1) < thr * thr)  # (h, K) inlier weights
+        wi = w * inside[idx]  # (h, K) inlier weights
         ok = _solvable(np.broadcast_to(src, (idx.size, K, 3)), np.broadcast_to(tgt, (idx.size, K, 3)), wi)
         T_new = np.empty_like(Ti)
         T_new[ok] = _kabsch_numpy(np.broadcast_to(src, (int(ok.sum()), K, 3)),
                                   np.broadcast_to(tgt, (int(ok.sum()), K, 3)), wi[ok])
-        s_new = np.full(idx.size, -np.inf)
-        s_new[ok] = _scores(src, tgt, w, T_new[ok], thr)
+        inside_new = np.zeros((idx.size, K), dtype=bool)
+        inside_new[ok] = _inliers(src, tgt, T_new[ok], thr)
+        s_new = np.where(ok, inside_new @ w, -np.inf)
         keep = s_new >= scores[idx]
         moved_on = keep & ~np.all(np.isclose(T_new, Ti, rtol=0.0, atol=1e-12), axis=(1, 2))
-        T[idx[keep]], scores[idx[keep]] = T_new[keep], s_new[keep]
+        T[idx[keep]], scores[idx[keep]], inside[idx[keep]] = T_new[keep], s_new[keep], inside_new[keep]
         active[idx[~moved_on]] = False
     order = np.argsort(-scores, kind="stable")
     return PoseHypotheses(transformations=kind.wrap(T[order]), scores=kind.wrap(scores[order]))

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from .._array import ArrayKind, is_tensor, to_numpy
+from .._array import ArrayKind, to_numpy
 from .._numba import jit
 from ..exceptions import ConvergenceWarning
 from ..geometry import _axis_angle_to_rotation_np, _invert_impl
@@ -331,8 +331,7 @@ def icp(
         (True, True)
     """
     check_same_device(source=source, target=target, init=init, target_normals=target_normals)
-    first = next((x for x in (source, target) if is_tensor(x)), None)
-    kind = ArrayKind(torch=True, device=first.device) if first is not None else ArrayKind()
+    kind = ArrayKind.of(source, target)
     src = check_points(to_numpy(source)[0], "source")
     tgt = check_points(to_numpy(target)[0], "target")
     T = np.eye(4) if init is None else check_transform(to_numpy(init)[0], "init")

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from .._array import ArrayKind, is_tensor, to_numpy
+from .._array import ArrayKind, to_numpy
 from ..exceptions import ConvergenceWarning
 from ..validation import check_correspondences, check_points, check_random_state, check_same_device, check_scalar
 from ._kernels import FWORK, ransac_block
@@ -160,8 +160,7 @@ def ransac(
         (True, 120, True)
     """
     check_same_device(source=source, target=target, correspondences=correspondences)
-    first = next((x for x in (source, target) if is_tensor(x)), None)
-    kind = ArrayKind(torch=True, device=first.device) if first is not None else ArrayKind()
+    kind = ArrayKind.of(source, target)
     source = check_points(to_numpy(source)[0], "source")
     target = check_points(to_numpy(target)[0], "target")
     if correspondences is None:
