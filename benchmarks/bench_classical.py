@@ -61,6 +61,9 @@ SCANS = {
     "autzen": "outdoor/autzen_trim_xyz.npy",
     "lion": "outdoor/lion_takanawa_xyz.npy",
 }
+#: Scans this benchmark does not use but ``load_scan`` can read: hippo2 is a second scan of hippo1's object,
+#: in no training or test pairs (``scripts/validate_shipped_model.py`` validates on it).
+OTHER_SCANS = {"hippo2": "objects/hippo2.ply"}
 QUICK_SCANS = ("bunny", "kitten", "hippo")
 VOXEL_DIVISOR = 80.0  # registration voxel = scan diagonal / 80 ...
 MIN_RATIO = 1.5  # ... but at least 1.5 resampling voxels of the pair (sparse scans: kitten, dragon)
@@ -74,7 +77,7 @@ def load_scan(name: str) -> np.ndarray:
     """The scan centred and scaled to a bounding-box diagonal of 1."""
     from pcreg.io import read_points
 
-    pts = np.asarray(read_points(DATA / SCANS[name]), dtype=np.float64)
+    pts = np.asarray(read_points(DATA / {**SCANS, **OTHER_SCANS}[name]), dtype=np.float64)
     pts = pts - (pts.min(axis=0) + pts.max(axis=0)) / 2
     return np.ascontiguousarray(pts / np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
 

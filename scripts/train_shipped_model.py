@@ -15,6 +15,7 @@ A new *phase* (other learning-rate settings, which a resumed run refuses) is a n
 starts from exported weights (``--warm-start``) with changed ``--recipe`` entries; pass the same
 ``--warm-start`` to ``--export`` so that the log and the curve keep every phase. ``--pool K`` with new seeds
 draws every epoch's pairs afresh from K times as many (the default repeats the same pairs each epoch).
+``--scale-jitter LOW HIGH`` stretches each scan pair by per-axis factors in ``[LOW, HIGH]``: new shapes.
 
     .venv/bin/python scripts/train_shipped_model.py --run runs/cpu-small --hours 1.4
     .venv/bin/python scripts/train_shipped_model.py --run runs/cpu-small --export pcreg/weights/cpu-small
@@ -77,17 +78,28 @@ class Concat:
         k = int(np.searchsorted(self.offsets, i, side="right") - 1)
         return self.parts[k][i - int(self.offsets[k])]
 
+    def set_epoch(self, epoch: int) -> None:
+        for part in self.parts:
+            if hasattr(part, "set_epoch"):
+                part.set_epoch(epoch)
+
 
 def training_data(num_synthetic: int, num_scan: int, max_rotation: float, *, pool: int = 1,
-                  synthetic_seed: int = 1, scan_seed: int = 2):
-    """The training pairs (``pool`` times the pairs of one epoch) and the trainer's validation pairs."""
-    from pcreg.data import ScanPairs, SyntheticScenes
+                  synthetic_seed: int = 1, scan_seed: int = 2, scale_jitter: tuple[float, float] | None = None):
+    """The training pairs (``pool`` times the pairs of one epoch) and the trainer's validation pairs.
+
+    ``scale_jitter=(low, high)`` stretches every scan pair by per-axis factors in that range
+    (``RandomScale(per_axis=True)``, drawn afresh each epoch): shapes the six scans do not have.
+    """
+    from pcreg.data import AugmentedPairs, RandomScale, ScanPairs, SyntheticScenes
 
     synthetic = SyntheticScenes(pool * num_synthetic, overlap_range=(0.1, 0.9), max_rotation=max_rotation,
                                 random_state=synthetic_seed)
     scans = {name: load_scan(DATA / rel) for name, rel in TRAIN_SCANS.items()}
     scan_pairs = ScanPairs(scans, num_pairs=pool * num_scan, overlap_range=(0.1, 0.9), voxel_size=SCAN_VOXEL,
                            max_rotation=max_rotation, random_state=scan_seed)
+    if scale_jitter is not None:
+        scan_pairs = AugmentedPairs(scan_pairs, RandomScale(*scale_jitter, per_axis=True), random_state=scan_seed)
     validation = SyntheticScenes(24, overlap_range=(0.3, 0.9), max_rotation=max_rotation, random_state=11)
     return Concat(synthetic, scan_pairs), validation
 
@@ -144,6 +156,8 @@ def main(argv=None) -> int:
                     help="draw each epoch's pairs from POOL times as many (new pairs every epoch)")
     ap.add_argument("--synthetic-seed", type=int, default=1, help="seed of the SyntheticScenes training pairs")
     ap.add_argument("--scan-seed", type=int, default=2, help="seed of the ScanPairs training pairs")
+    ap.add_argument("--scale-jitter", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                    help="stretch each scan pair by per-axis factors in [LOW, HIGH] (shape augmentation)")
     ap.add_argument("--export", type=Path, default=None, help="write the current weights there and exit")
     ap.add_argument("--threads", type=int, default=None, help="torch and numba threads (default: all cores)")
     ap.add_argument("--warm-start", type=Path, default=None,
@@ -166,6 +180,8 @@ def main(argv=None) -> int:
         ap.error(f"--recipe: unknown entries {unknown}; known: {sorted(RECIPE)}")
     if args.pool < 1:
         ap.error(f"--pool must be at least 1, got {args.pool}")
+    if args.scale_jitter is not None and not 0 < args.scale_jitter[0] <= args.scale_jitter[1]:
+        ap.error(f"--scale-jitter needs 0 < LOW <= HIGH, got {args.scale_jitter}")
     # seeds of pairs never trained on: the trainer's validation (11) and validate_shipped_model.py's 10-30 %
     # scenes (12); bench_accuracy.make_pairs' test seeds (100+, 200+) and its validation crops (300+)
     held_out = {11, 12} | set(range(100, 400))
@@ -210,7 +226,8 @@ def main(argv=None) -> int:
                                                              "max_rotation": args.max_rotation,
                                                              "scans": sorted(TRAIN_SCANS), "pool": args.pool,
                                                              "synthetic_seed": args.synthetic_seed,
-                                                             "scan_seed": args.scan_seed}}
+                                                             "scan_seed": args.scan_seed,
+                                                             "scale_jitter": args.scale_jitter}}
         if parent is not None:
             log["warm_start"] = _phases(parent)
             for ph in log["warm_start"]:
@@ -220,7 +237,8 @@ def main(argv=None) -> int:
         print(f"exported epoch {ckpt['state']['epoch']} step {ckpt['state']['global_step']} to {args.export}")
         return 0
     train, validation = training_data(args.num_synthetic, args.num_scan, args.max_rotation, pool=args.pool,
-                                      synthetic_seed=args.synthetic_seed, scan_seed=args.scan_seed)
+                                      synthetic_seed=args.synthetic_seed, scan_seed=args.scan_seed,
+                                      scale_jitter=args.scale_jitter)
     t0 = time.time()
     reg.fit(train, validation=validation, resume=True)
     for rec in reg.history_:

@@ -5,14 +5,19 @@ building, synthetic seeds 200+). Decisions made during training (continue or sto
 post-processing) must not look at those. This script measures on *validation* pairs instead, built exactly
 like the benchmark's, from data the benchmark never uses:
 
-- *real scans*: :class:`pcreg.data.ScanPairs` cut from the training scans (bunny, dragon, kitten, hippo, autzen,
-  lion; new crops, motions and noise: seeds 300+), ``--per-scan`` pairs per scan and band;
+- *real scans* (``--scans``): :class:`pcreg.data.ScanPairs` (seeds 300+), ``--per-scan`` pairs per scan and
+  band. The default is ``hippo2``, the one scan that neither training nor the benchmark uses (a second scan of
+  the object of the training scan ``hippo1``, so only partly unseen). ``--scans in-training`` validates on new
+  crops of the six training scans instead (bunny, dragon, kitten, hippo, autzen, lion), which the first
+  sessions did: it rewards fitting those objects and, for the choice of 8 against 16 phase-2 epochs, pointed
+  the other way from the unseen test scans (see ``docs/benchmarks.md``);
 - *synthetic*: :class:`pcreg.data.SyntheticScenes` seed 11 (30-90 %: the trainer's per-epoch validation set)
-  and seed 12 (10-30 %), ``--synthetic`` pairs.
+  and seed 12 (10-30 %), ``--synthetic`` pairs. Training draws its scenes from other seeds.
 
 For each model: recall of MT-PCR alone and of MT-PCR + ICP (pcreg's point-to-plane ICP at the classical voxel),
-with the benchmark's success rule (RRE < 15 deg, RTE < 12 classical voxels). With 96 pairs a recall near 75 %
-has a standard error of about 4 pairs: differences of a few pairs are noise.
+with the benchmark's success rule (RRE < 15 deg, RTE < 12 classical voxels). With 48 pairs a recall near 70 %
+has a standard error of about 3 pairs: differences of a few pairs are noise. ``--pairs-json`` writes every
+pair's errors, for a failure analysis.
 
     .venv/bin/python scripts/validate_shipped_model.py                        # the shipped weights
     .venv/bin/python scripts/validate_shipped_model.py --checkpoint runs/cpu-small/last.pt other/last.pt
@@ -21,6 +26,7 @@ has a standard error of about 4 pairs: differences of a few pairs are noise.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import warnings
@@ -29,30 +35,29 @@ from pathlib import Path
 os.environ.setdefault("NUMBA_THREADING_LAYER", "omp")
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from _common import markdown_table, set_threads  # noqa: E402
+from _common import markdown_table, set_threads, write_text_atomic  # noqa: E402
 
-VALIDATION_SCANS = ("bunny", "dragon", "kitten", "hippo", "autzen", "lion")  # = the training scans
+HELD_OUT_SCANS = ("hippo2",)  # in no training pairs and no test pairs
+TRAINING_SCANS = ("bunny", "dragon", "kitten", "hippo", "autzen", "lion")  # of scripts/train_shipped_model.py
+SCAN_SETS = {"held-out": HELD_OUT_SCANS, "in-training": TRAINING_SCANS}
 
 
-def validation_pairs(per_scan: int, synthetic: int, bands: list[str], max_rotation: float):
+def validation_pairs(scans: tuple[str, ...], per_scan: int, synthetic: int, bands: list[str], max_rotation: float):
     """{(dataset, band): [(pair, classical voxel, MT-PCR data voxel)]}, built as the benchmark's test pairs."""
     from bench_accuracy import make_pairs
 
-    return make_pairs(synthetic, max_rotation, scans=VALIDATION_SCANS, scan_seed=300, synthetic_seed=11,
+    return make_pairs(synthetic, max_rotation, scans=scans, scan_seed=300, synthetic_seed=11,
                       per_scan=per_scan, bands=tuple(bands))
 
 
-def evaluate(reg, groups) -> dict:
-    """{(dataset, band): (MT-PCR successes, MT-PCR + ICP successes, pairs)}."""
+def evaluate(reg, groups) -> tuple[dict, list[dict]]:
+    """{(dataset, band): (MT-PCR successes, MT-PCR + ICP successes, pairs)} and one record per pair."""
     from bench_accuracy import is_registered, pose_errors
 
     from pcreg.registration import ICPRegistrator
 
-    def ok(T, pair, voxel):
-        return is_registered(*pose_errors(T, pair, voxel))
-
-    out = {}
-    for key, items in groups.items():
+    out, records = {}, []
+    for (dataset, band), items in groups.items():
         alone = refined = 0
         for pair, voxel, data_voxel in items:
             reg.set_params(voxel_size=data_voxel)
@@ -60,18 +65,25 @@ def evaluate(reg, groups) -> dict:
                 warnings.simplefilter("ignore")
                 T = reg.register(pair.source, pair.target).transformation
                 T_icp = ICPRegistrator(voxel_size=voxel).register(pair.source, pair.target, init=T).transformation
-            alone += ok(T, pair, voxel)
-            refined += ok(T_icp, pair, voxel)
-        out[key] = (alone, refined, len(items))
-    return out
+            errors = pose_errors(T, pair, voxel), pose_errors(T_icp, pair, voxel)
+            alone += is_registered(*errors[0])
+            refined += is_registered(*errors[1])
+            records.append(dict(data=dataset, band=band, name=pair.name, overlap=float(pair.overlap),
+                                rre=float(errors[0][0]), rte_voxels=float(errors[0][1]),
+                                rre_icp=float(errors[1][0]), rte_icp_voxels=float(errors[1][1])))
+        out[(dataset, band)] = (alone, refined, len(items))
+    return out, records
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights", type=Path, default=None, help="Registrator folder (default: the shipped one)")
     ap.add_argument("--checkpoint", type=Path, nargs="+", default=[], help="training checkpoints (last.pt) instead")
-    ap.add_argument("--per-scan", type=int, default=12, help="real-scan pairs per training scan and band")
+    ap.add_argument("--scans", nargs="+", default=["held-out"],
+                    help="scan names, or 'held-out' (hippo2, the default) or 'in-training' (the six training scans)")
+    ap.add_argument("--per-scan", type=int, default=24, help="real-scan pairs per scan and band")
     ap.add_argument("--synthetic", type=int, default=24, help="synthetic pairs per band")
+    ap.add_argument("--pairs-json", type=Path, default=None, help="write every pair's errors there (JSON)")
     ap.add_argument("--bands", nargs="+", default=["30-90 %"], choices=["30-90 %", "10-30 %"])
     ap.add_argument("--max-rotation", type=float, default=60.0)
     ap.add_argument("--threads", type=int, default=1, help="torch and numba threads (default 1)")
@@ -90,19 +102,34 @@ def main(argv=None) -> int:
     reg = load(args.weights) if args.weights is not None else MTPCRRegistrator.from_pretrained("cpu-small", verbose=0)
     if args.pose_hypotheses is not None:
         reg.model_.config = reg.model_.config.replace(pose_hypotheses=args.pose_hypotheses)
-    groups = validation_pairs(args.per_scan, args.synthetic, args.bands, args.max_rotation)
+    scans = tuple(name for entry in args.scans for name in SCAN_SETS.get(entry, (entry,)))
+    from bench_accuracy import HELD_OUT_SCANS as TEST_SCANS
+    from bench_classical import OTHER_SCANS, SCANS
+
+    if set(scans) & set(TEST_SCANS):
+        ap.error(f"--scans: {sorted(set(scans) & set(TEST_SCANS))} are the benchmark's test scans; validate on others")
+
+    known = {**SCANS, **OTHER_SCANS}
+    unknown = [name for name in scans if name not in known]
+    if unknown:
+        ap.error(f"--scans: unknown {unknown}; use 'held-out', 'in-training' or scan names from {sorted(known)}")
+    groups = validation_pairs(scans, args.per_scan, args.synthetic, args.bands, args.max_rotation)
     models = [(str(args.weights or "shipped cpu-small"), None)] if not args.checkpoint else \
         [(str(c), c) for c in args.checkpoint]
-    rows = []
+    rows, records = [], []
     for name, ckpt in models:
         if ckpt is not None:
             ckpt_data = load_checkpoint(ckpt)
             reg.model_.load_state_dict(ckpt_data["model"])
             st = ckpt_data["state"]
             name = f"{name} (epoch {st['epoch']}, step {st['global_step']})"
-        for (dataset, band), (alone, refined, n) in evaluate(reg, groups).items():
+        counts, pair_records = evaluate(reg, groups)
+        records.extend(dict(model=name, **r) for r in pair_records)
+        for (dataset, band), (alone, refined, n) in counts.items():
             rows.append([name, dataset, band, n, f"{alone} ({alone / n:.1%})", f"{refined} ({refined / n:.1%})"])
     print(markdown_table(["model", "data", "overlap", "pairs", "MT-PCR", "MT-PCR + ICP"], rows))
+    if args.pairs_json is not None:
+        write_text_atomic(args.pairs_json, json.dumps(records, indent=1) + "\n")
     return 0
 
 

@@ -370,15 +370,25 @@ class UniformNoise(_Augmentation):
 
 
 class RandomScale(_Augmentation):
-    """Scale both clouds about the origin by one factor uniform in ``[low, high]``; the pose follows.
+    """Scale both clouds by factors uniform in ``[low, high]``; the ground truth stays exact.
 
+    Isotropic (default): both clouds are scaled about the origin by one factor ``s``, so
     ``target ≈ source @ R.T + t`` becomes ``s target ≈ (s source) @ R.T + s t``: the rotation is kept and the
-    translation scaled. ``extras["voxel_size"]`` and ``extras["overlap_radius"]``, when present, are scaled
-    too (so the overlap is unchanged).
+    translation scaled.
+
+    ``per_axis=True``: one factor per axis, ``A = diag(s_x, s_y, s_z)``, applied to the target in its frame
+    and to the source through the pose (``T^-1 A T``), as if the scanned object itself had been stretched
+    before the two views were cut: ``T_target_source`` is unchanged and holds on every point, and the pair
+    gets shapes no scan had (a shape augmentation; it needs the pair's pose). The overlap ratio is
+    recomputed when the pair has one.
+
+    ``extras["voxel_size"]`` and ``extras["overlap_radius"]``, when present, are scaled too (by the
+    geometric mean of the factors when ``per_axis``).
 
     Args:
         low: smallest factor, > 0.
         high: largest factor, >= low.
+        per_axis: draw one factor per axis (shape change) instead of one for all.
         p: probability of scaling at all, in [0, 1].
 
     Examples:
@@ -390,31 +400,56 @@ class RandomScale(_Augmentation):
         >>> out = RandomScale(2.0, 2.0)(pair, np.random.default_rng(0))
         >>> out.T_target_source[:3, 3], out.target[0]
         (array([2., 2., 2.]), array([2., 2., 2.]))
+        >>> out = RandomScale(0.5, 2.0, per_axis=True)(pair, np.random.default_rng(0))
+        >>> bool(np.allclose(out.source @ T[:3, :3].T + T[:3, 3], out.target))
+        True
     """
 
-    def __init__(self, low: float = 0.8, high: float = 1.2, *, p: float = 1.0) -> None:
+    def __init__(self, low: float = 0.8, high: float = 1.2, *, per_axis: bool = False, p: float = 1.0) -> None:
         self.low = check_scalar(low, "low", min=0.0, include_min=False)
         self.high = check_scalar(high, "high", min=0.0, include_min=False)
         if self.low > self.high:
             raise ValueError(f"low must be <= high, got low={self.low}, high={self.high}")
+        if not isinstance(per_axis, (bool, np.bool_)):
+            raise TypeError(f"per_axis must be True or False, got {per_axis!r}")
+        self.per_axis = bool(per_axis)
         self.p = _check_probability(p)
 
     def __call__(self, pair: RegistrationPair, rng: Any) -> RegistrationPair:
         pair = _check_pair(pair)
         rng = _rng(rng)
+        if self.per_axis and pair.T_target_source is None:
+            raise ValueError("RandomScale(per_axis=True) needs the pair's T_target_source (it stretches the "
+                             "target in its frame and the source through the pose); use per_axis=False")
         if rng.random() >= self.p:
             return pair
+        if self.per_axis:
+            return self._stretch(pair, rng.uniform(self.low, self.high, size=3))
         s = float(rng.uniform(self.low, self.high))
         T = None
         if pair.T_target_source is not None:
             T = pair.T_target_source.copy()
             T[:3, 3] *= s
-        extras = dict(pair.extras)
-        for key in ("voxel_size", "overlap_radius"):
-            if isinstance(extras.get(key), numbers.Real):
-                extras[key] = extras[key] * s
         return dataclasses.replace(pair, source=pair.source * s, target=pair.target * s, T_target_source=T,
-                                   extras=extras)
+                                   extras=_scaled_lengths(pair.extras, s))
+
+    @staticmethod
+    def _stretch(pair: RegistrationPair, factors: np.ndarray) -> RegistrationPair:
+        T = pair.T_target_source
+        A = np.diag([*factors, 1.0])
+        out = dataclasses.replace(pair, target=apply_transform(pair.target, A),
+                                  source=apply_transform(pair.source, invert_transform(T) @ A @ T),
+                                  extras=_scaled_lengths(pair.extras, float(np.prod(factors)) ** (1.0 / 3.0)))
+        return out if pair.overlap is None else _update_overlap(out, None)
+
+
+def _scaled_lengths(extras: dict, s: float) -> dict:
+    """``extras`` with its lengths (``voxel_size``, ``overlap_radius``) multiplied by ``s``."""
+    extras = dict(extras)
+    for key in ("voxel_size", "overlap_radius"):
+        if isinstance(extras.get(key), numbers.Real):
+            extras[key] = extras[key] * s
+    return extras
 
 
 class RandomCrop(_Augmentation):

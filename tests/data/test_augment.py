@@ -48,6 +48,7 @@ RIGID = [
     RandomTransform(None, 2.0, apply_to="both"),
     RandomTransform(30.0, 0.5, apply_to="either", center="centroid"),
     RandomScale(0.5, 2.0),
+    RandomScale(0.5, 2.0, per_axis=True),
     AUGMENTATION_PRESETS["3dmatch"],
     AUGMENTATION_PRESETS["kitti"],
     Compose([RandomRotation(yaw=180, p=1.0), RandomScale(), RandomTransform(10.0, 1.0, apply_to="target")]),
@@ -104,6 +105,31 @@ def test_scale_scales_translation_and_radius(pair):
     np.testing.assert_allclose(out.T_target_source[:3, 3], 2 * pair.T_target_source[:3, 3])
     np.testing.assert_allclose(out.T_target_source[:3, :3], pair.T_target_source[:3, :3])
     assert out.extras["overlap_radius"] == pytest.approx(0.1)
+
+
+def test_per_axis_scale_stretches_the_shape_and_keeps_the_pose(pair):
+    out = RandomScale(0.5, 2.0, per_axis=True)(pair, np.random.default_rng(3))
+    np.testing.assert_array_equal(out.T_target_source, pair.T_target_source)
+    factors = np.linalg.lstsq(pair.target, out.target, rcond=None)[0]  # the target was mapped by diag(factors)
+    np.testing.assert_allclose(factors, np.diag(np.diag(factors)), atol=1e-9)
+    s = np.diag(factors)
+    assert np.all((0.5 <= s) & (s <= 2.0)) and np.ptp(s) > 0.1  # a stretch, not a similarity
+    assert out.extras["overlap_radius"] == pytest.approx(0.05 * np.prod(s) ** (1 / 3))
+    # the overlap is recomputed: a cropped target loses its far half
+    half = RegistrationPair(pair.source, pair.target[pair.target[:, 0] < np.median(pair.target[:, 0])],
+                            pair.T_target_source, overlap=0.5, extras={"overlap_radius": 0.05})
+    out = RandomScale(0.8, 1.25, per_axis=True)(half, np.random.default_rng(0))
+    radius = out.extras["overlap_radius"]
+    assert out.overlap == pytest.approx(overlap_ratio(out.source, out.target, out.T_target_source, radius))
+    assert 0.4 < out.overlap < 0.6
+
+
+def test_per_axis_scale_needs_a_pose(pair):
+    unposed = dataclasses.replace(pair, T_target_source=None)
+    with pytest.raises(ValueError, match=r"per_axis=True\) needs the pair.s T_target_source"):
+        RandomScale(per_axis=True, p=0.0)(unposed, np.random.default_rng(0))
+    out = RandomScale(2.0, 2.0)(unposed, np.random.default_rng(0))  # isotropic scaling needs none
+    np.testing.assert_allclose(out.target, 2 * pair.target)
 
 
 @pytest.mark.parametrize("aug", [GaussianNoise(0.01), GaussianNoise(0.01, clip=0.015), UniformNoise(0.0025)])
@@ -234,6 +260,7 @@ def test_augmented_pairs_accept_presets_and_lists(pair):
         (lambda: UniformNoise(-1), "amplitude"),
         (lambda: RandomScale(1.2, 0.8), "low"),
         (lambda: RandomScale(0.0, 1.0), "low"),
+        (lambda: RandomScale(per_axis="yes"), "per_axis"),
         (lambda: RandomCrop(keep=(0.0, 0.5)), "keep"),
         (lambda: RandomCrop(keep=(0.9, 0.5)), "keep"),
         (lambda: RandomCrop(keep=0.5), "keep"),
