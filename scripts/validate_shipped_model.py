@@ -15,8 +15,9 @@ like the benchmark's, from data the benchmark never uses:
   and seed 12 (10-30 %), ``--synthetic`` pairs. Training draws its scenes from other seeds.
 
 For each model: recall of MT-PCR alone and of MT-PCR + ICP (pcreg's point-to-plane ICP at the classical voxel),
-with the benchmark's success rule (RRE < 15 deg, RTE < 12 classical voxels). With 48 pairs a recall near 70 %
-has a standard error of about 3 pairs: differences of a few pairs are noise. ``--pairs-json`` writes every
+with the benchmark's success rule (RRE < 15 deg, RTE < 12 classical voxels). The defaults (24 hippo2 and 48
+synthetic pairs per band, both bands) are the set that chose the shipped weights. With 48 pairs a recall
+near 70 % has a standard error of about 3 pairs: differences of a few pairs are noise. ``--pairs-json`` writes every
 pair's errors, for a failure analysis.
 
     .venv/bin/python scripts/validate_shipped_model.py                        # the shipped weights
@@ -82,9 +83,9 @@ def main(argv=None) -> int:
     ap.add_argument("--scans", nargs="+", default=["held-out"],
                     help="scan names, or 'held-out' (hippo2, the default) or 'in-training' (the six training scans)")
     ap.add_argument("--per-scan", type=int, default=24, help="real-scan pairs per scan and band")
-    ap.add_argument("--synthetic", type=int, default=24, help="synthetic pairs per band")
+    ap.add_argument("--synthetic", type=int, default=48, help="synthetic pairs per band")
     ap.add_argument("--pairs-json", type=Path, default=None, help="write every pair's errors there (JSON)")
-    ap.add_argument("--bands", nargs="+", default=["30-90 %"], choices=["30-90 %", "10-30 %"])
+    ap.add_argument("--bands", nargs="+", default=["30-90 %", "10-30 %"], choices=["30-90 %", "10-30 %"])
     ap.add_argument("--max-rotation", type=float, default=60.0)
     ap.add_argument("--threads", type=int, default=1, help="torch and numba threads (default 1)")
     ap.add_argument("--pose-hypotheses", type=int, default=None,
@@ -94,14 +95,6 @@ def main(argv=None) -> int:
         ap.error("--per-scan and --synthetic must be >= 1")
     if args.pose_hypotheses is not None and args.pose_hypotheses < 0:
         ap.error("--pose-hypotheses must be >= 0")
-
-    set_threads(args.threads)
-    from pcreg.registration import MTPCRRegistrator, load
-    from pcreg.training import load_checkpoint
-
-    reg = load(args.weights) if args.weights is not None else MTPCRRegistrator.from_pretrained("cpu-small", verbose=0)
-    if args.pose_hypotheses is not None:
-        reg.model_.config = reg.model_.config.replace(pose_hypotheses=args.pose_hypotheses)
     scans = tuple(name for entry in args.scans for name in SCAN_SETS.get(entry, (entry,)))
     from bench_accuracy import HELD_OUT_SCANS as TEST_SCANS
     from bench_classical import OTHER_SCANS, SCANS
@@ -113,6 +106,14 @@ def main(argv=None) -> int:
     unknown = [name for name in scans if name not in known]
     if unknown:
         ap.error(f"--scans: unknown {unknown}; use 'held-out', 'in-training' or scan names from {sorted(known)}")
+
+    set_threads(args.threads)
+    from pcreg.registration import MTPCRRegistrator, load
+    from pcreg.training import load_checkpoint
+
+    reg = load(args.weights) if args.weights is not None else MTPCRRegistrator.from_pretrained("cpu-small", verbose=0)
+    if args.pose_hypotheses is not None:
+        reg.model_.config = reg.model_.config.replace(pose_hypotheses=args.pose_hypotheses)
     groups = validation_pairs(scans, args.per_scan, args.synthetic, args.bands, args.max_rotation)
     models = [(str(args.weights or "shipped cpu-small"), None)] if not args.checkpoint else \
         [(str(c), c) for c in args.checkpoint]

@@ -59,7 +59,7 @@ def test_validation_on_the_held_out_scan_writes_every_pair(tmp_path):
     if not _data_dir().is_file():
         pytest.skip(f"the real scans are not in {_data_dir().parent.parent} (set PCREG_DATA)")
     out = tmp_path / "pairs.json"
-    proc = _run(VALIDATE, "--per-scan", "1", "--synthetic", "1", "--pairs-json", str(out))
+    proc = _run(VALIDATE, "--per-scan", "1", "--synthetic", "1", "--bands", "30-90 %", "--pairs-json", str(out))
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "| shipped cpu-small | real scans | 30-90 % | 1 |" in proc.stdout
     records = json.loads(out.read_text())
