@@ -35,11 +35,13 @@ from pathlib import Path
 
 os.environ.setdefault("NUMBA_THREADING_LAYER", "omp")
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from _common import markdown_table, set_threads, write_text_atomic  # noqa: E402
+from train_shipped_model import TRAIN_SCANS  # noqa: E402
 
 HELD_OUT_SCANS = ("hippo2",)  # in no training pairs and no test pairs
-TRAINING_SCANS = ("bunny", "dragon", "kitten", "hippo", "autzen", "lion")  # of scripts/train_shipped_model.py
+TRAINING_SCANS = tuple(TRAIN_SCANS)
 SCAN_SETS = {"held-out": HELD_OUT_SCANS, "in-training": TRAINING_SCANS}
 
 

@@ -19,7 +19,7 @@ def _run(script: Path, *args: str, timeout: float = 300) -> subprocess.Completed
                           timeout=timeout)
 
 
-def _data_dir() -> Path:
+def _hippo2_file() -> Path:
     sys.path.insert(0, str(ROOT / "benchmarks"))
     try:
         import bench_classical
@@ -56,8 +56,8 @@ def test_training_refuses_bad_arguments(args, match):
 
 
 def test_validation_on_the_held_out_scan_writes_every_pair(tmp_path):
-    if not _data_dir().is_file():
-        pytest.skip(f"the real scans are not in {_data_dir().parent.parent} (set PCREG_DATA)")
+    if not _hippo2_file().is_file():
+        pytest.skip(f"the scan {_hippo2_file()} is missing (set PCREG_DATA)")
     out = tmp_path / "pairs.json"
     proc = _run(VALIDATE, "--per-scan", "1", "--synthetic", "1", "--bands", "30-90 %", "--pairs-json", str(out))
     assert proc.returncode == 0, proc.stderr[-2000:]
