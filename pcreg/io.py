@@ -44,7 +44,7 @@ from typing import Any, BinaryIO, Callable, Mapping, Union
 import numpy as np
 
 from ._array import to_numpy
-from .validation import check_points, check_transform
+from .validation import check_bool, check_points, check_transform
 
 __all__ = [
     "POINT_FORMATS",
@@ -691,8 +691,8 @@ def read_points(
     """
     p = _existing_file(path)
     ext = _extension(p)
-    if not isinstance(return_attributes, bool) or not isinstance(drop_nonfinite, bool):
-        raise TypeError("return_attributes and drop_nonfinite must be True or False")
+    return_attributes = check_bool(return_attributes, "return_attributes")
+    drop_nonfinite = check_bool(drop_nonfinite, "drop_nonfinite")
     try:
         out_dtype = np.dtype(dtype)
     except TypeError:

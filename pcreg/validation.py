@@ -35,6 +35,7 @@ __all__ = [
     "check_correspondences",
     "check_transform",
     "check_scalar",
+    "check_bool",
     "check_option",
     "check_random_state",
     "check_same_device",
@@ -378,6 +379,17 @@ def check_scalar(
     if max is not None and (value > max or (value == max and not include_max)):
         raise ValueError(f"{name} must be {'<=' if include_max else '<'} {max}, got {value}")
     return value
+
+
+def check_bool(value: Any, name: str) -> bool:
+    """Validate a flag (``bool`` or ``numpy.bool_``) and return it as ``bool``.
+
+    Raises:
+        TypeError: anything else, 0 and 1 included.
+    """
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
 
 
 def check_option(value: Any, name: str, options: Iterable[Any]):

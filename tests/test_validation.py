@@ -4,6 +4,7 @@ import torch
 
 from pcreg.validation import (
     check_array,
+    check_bool,
     check_correspondences,
     check_grid,
     check_lengths,
@@ -102,6 +103,18 @@ def test_small_validators():
         check_option("c", "method", ["a", "b"])
     with pytest.raises(ValueError, match="ndim"):
         check_array(np.zeros((2, 2)), "ndim", ndim=1)
+
+
+@pytest.mark.parametrize("flag", [True, False, np.bool_(True), np.bool_(False)])
+def test_check_bool_accepts_flags_and_returns_python_bools(flag):
+    out = check_bool(flag, "mutual")
+    assert out is bool(flag)
+
+
+@pytest.mark.parametrize("bad", [0, 1, "yes", None, np.array([True, False])])
+def test_check_bool_rejects_everything_else_naming_the_argument(bad):
+    with pytest.raises(TypeError, match="mutual must be True or False, got"):
+        check_bool(bad, "mutual")
 
 
 def test_check_random_state_is_local_and_deterministic():

@@ -40,7 +40,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..geometry import apply_transform, invert_transform, make_transform, random_transform
-from ..validation import check_option, check_random_state, check_scalar
+from ..validation import check_bool, check_option, check_random_state, check_scalar
 from ._sequence import PairSequence, _seed_of
 from .pair import RegistrationPair
 from .scan_pairs import overlap_ratio
@@ -410,9 +410,7 @@ class RandomScale(_Augmentation):
         self.high = check_scalar(high, "high", min=0.0, include_min=False)
         if self.low > self.high:
             raise ValueError(f"low must be <= high, got low={self.low}, high={self.high}")
-        if not isinstance(per_axis, (bool, np.bool_)):
-            raise TypeError(f"per_axis must be True or False, got {per_axis!r}")
-        self.per_axis = bool(per_axis)
+        self.per_axis = check_bool(per_axis, "per_axis")
         self.p = _check_probability(p)
 
     def __call__(self, pair: RegistrationPair, rng: Any) -> RegistrationPair:

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from ..geometry import invert_transform
-from ..validation import check_scalar
+from ..validation import check_bool, check_scalar
 from .pair import RegistrationPair
 from .threedmatch import _BenchmarkPairs, _check_root, _prepare
 
@@ -387,9 +387,7 @@ class KITTIPairs(_BenchmarkPairs):
         self.sequences = _check_sequences(split)
         self.min_distance = check_scalar(min_distance, "min_distance", min=0.0, include_min=False)
         self.window = check_scalar(window, "window", kind=int, min=2)
-        if not isinstance(refine, bool):
-            raise TypeError(f"refine must be True or False, got {refine!r}")
-        self.refine = refine
+        self.refine = check_bool(refine, "refine")
         self.min_range = check_scalar(min_range, "min_range", min=0.0, allow_none=True)
         self.exclude = tuple(tuple(int(v) for v in e) for e in exclude)
         self.pairs_file = pairs_file

@@ -65,7 +65,7 @@ from typing import Any
 
 import numpy as np
 
-from ..validation import check_option, check_scalar
+from ..validation import check_bool, check_option, check_scalar
 from ._sequence import PairSequence, _seed_of
 from .pair import RegistrationPair
 
@@ -262,9 +262,7 @@ class ThreeDMatchPairs(_BenchmarkPairs):
             raise TypeError(f"benchmark must be a name such as '3DMatch' or '3DLoMatch' (or a path), got {benchmark!r}")
         self.benchmark = str(benchmark)
         check_option(layout, "layout", ("auto",) + THREEDMATCH_LAYOUTS)
-        if not isinstance(non_consecutive, bool):
-            raise TypeError(f"non_consecutive must be True or False, got {non_consecutive!r}")
-        self.non_consecutive = non_consecutive
+        self.non_consecutive = check_bool(non_consecutive, "non_consecutive")
         self._init_sampling(voxel_size, max_points, random_state)
 
         self.layout = self._detect(layout)

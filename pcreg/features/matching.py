@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from .._array import ArrayKind, to_numpy
-from ..validation import check_array, check_same_device, check_scalar
+from ..validation import check_array, check_bool, check_same_device, check_scalar
 
 __all__ = ["mutual_matches"]
 
@@ -111,7 +111,6 @@ def mutual_matches(
             f"features_source and features_target must have the same number of channels, got "
             f"{fs.shape[1]} and {ft.shape[1]}; compute both with the same descriptor settings"
         )
-    if not isinstance(mutual, (bool, np.bool_)):
-        raise TypeError(f"mutual must be True or False, got {mutual!r}")
+    mutual = check_bool(mutual, "mutual")
     min_mutual = check_scalar(min_mutual, "min_mutual", kind=int, min=0)
     return kind.wrap(_match(fs, ft, bool(mutual), min_mutual)[0])

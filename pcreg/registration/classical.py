@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..exceptions import ConvergenceWarning
-from ..validation import check_option, check_random_state, check_scalar
+from ..validation import check_bool, check_option, check_random_state, check_scalar
 from .base import BaseRegistrator, RegistrationResult
 
 __all__ = ["FPFHRansacRegistrator", "ICPRegistrator", "downsample"]
@@ -317,8 +317,7 @@ class FPFHRansacRegistrator(BaseRegistrator):
             check_scalar(getattr(self, name), name, **positive)
         check_scalar(self.normal_max_nn, "normal_max_nn", kind=int, min=3)
         check_scalar(self.feature_max_nn, "feature_max_nn", kind=int, min=1)
-        if not isinstance(self.mutual, (bool, np.bool_)):
-            raise TypeError(f"mutual must be True or False, got {self.mutual!r}")
+        check_bool(self.mutual, "mutual")
         check_scalar(self.max_iterations, "max_iterations", kind=int, min=1)
         check_scalar(self.confidence, "confidence", min=0.0, max=1.0, include_min=False)
         check_scalar(self.edge_length_ratio, "edge_length_ratio", min=0.0, max=1.0, include_min=False,

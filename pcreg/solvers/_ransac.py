@@ -11,7 +11,8 @@ import numpy as np
 
 from .._array import ArrayKind, to_numpy
 from ..exceptions import ConvergenceWarning
-from ..validation import check_correspondences, check_points, check_random_state, check_same_device, check_scalar
+from ..validation import (check_bool, check_correspondences, check_points, check_random_state, check_same_device,
+                          check_scalar)
 from ._kernels import FWORK, ransac_block
 from ._kabsch import _degeneracy, _kabsch_numpy, _singular_values
 
@@ -179,9 +180,7 @@ def ransac(
     sample_size = check_scalar(sample_size, "sample_size", kind=int, min=3)
     ratio = check_scalar(edge_length_ratio, "edge_length_ratio", min=0.0, max=1.0, include_min=False, allow_none=True)
     refine_iterations = check_scalar(refine_iterations, "refine_iterations", kind=int, min=1)
-    for flag, name in ((distance_check, "distance_check"), (refine, "refine")):
-        if not isinstance(flag, (bool, np.bool_)):
-            raise TypeError(f"{name} must be True or False, got {flag!r}")
+    distance_check, refine = check_bool(distance_check, "distance_check"), check_bool(refine, "refine")
     rng = check_random_state(random_state)
     K = src.shape[0]
     if K < sample_size:
