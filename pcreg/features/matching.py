@@ -113,4 +113,4 @@ def mutual_matches(
         )
     mutual = check_bool(mutual, "mutual")
     min_mutual = check_scalar(min_mutual, "min_mutual", kind=int, min=0)
-    return kind.wrap(_match(fs, ft, bool(mutual), min_mutual)[0])
+    return kind.wrap(_match(fs, ft, mutual, min_mutual)[0])

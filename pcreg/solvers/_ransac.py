@@ -205,7 +205,7 @@ def ransac(
     while done < max_iterations:
         n = min(_BLOCK, max_iterations - done)
         ransac_block(
-            sx, tx, seed, done, sample_size, thr * thr, edge, bool(distance_check),
+            sx, tx, seed, done, sample_size, thr * thr, edge, distance_check,
             counts[:n], Rs[:n], ts[:n], iwork[:n], fwork[:n],
         )
         j = int(np.argmax(counts[:n]))  # first maximum: the earliest iteration wins ties
