@@ -36,7 +36,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ._array import is_tensor
-from .validation import check_array, check_points, check_random_state, check_same_device, check_scalar, check_transform
+from .validation import (check_array, check_bool, check_points, check_random_state, check_same_device, check_scalar,
+                         check_transform)
 
 if TYPE_CHECKING:
     import torch
@@ -426,6 +427,7 @@ def random_rotation(
     """
     gen = _rng(rng)
     n = _check_size(size)
+    degrees = check_bool(degrees, "degrees")
     m = 1 if n is None else n
     if max_angle is None:
         q = gen.standard_normal((m, 4))
@@ -633,6 +635,7 @@ def rotation_angle(R: Any, degrees: bool = True) -> float | np.ndarray | torch.T
     R = check_array(R, "R", kind="float")
     if R.ndim not in (2, 3) or tuple(R.shape[-2:]) not in ((3, 3), (4, 4)):
         raise ValueError(f"R must have shape (3, 3), (4, 4), (B, 3, 3) or (B, 4, 4), got {tuple(R.shape)}")
+    degrees = check_bool(degrees, "degrees")
     if is_tensor(R):
         R = _float_tensor(R)
     xp = _xp(R)

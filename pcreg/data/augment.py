@@ -85,7 +85,9 @@ def euler_to_rotation(roll: float, pitch: float, yaw: float, degrees: bool = Tru
         >>> euler_to_rotation(0, 0, 90).round(6) @ np.array([1.0, 0, 0])
         array([0., 1., 0.])
     """
-    a = np.deg2rad([roll, pitch, yaw]) if degrees else np.asarray([roll, pitch, yaw], dtype=float)
+    a = np.asarray([roll, pitch, yaw], dtype=float)
+    if check_bool(degrees, "degrees"):
+        a = np.deg2rad(a)
     cr, sr = math.cos(a[0]), math.sin(a[0])
     cp, sp = math.cos(a[1]), math.sin(a[1])
     cy, sy = math.cos(a[2]), math.sin(a[2])

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from ..validation import check_bool
 from .pair import RegistrationPair
 
 __all__ = ["PairBatch", "collate_pairs"]
@@ -135,7 +136,7 @@ def collate_pairs(pairs: Any, *, require_pose: bool = True) -> PairBatch:
         - T_target_source: (B, 4, 4)
 
     Raises:
-        TypeError: items that are not :class:`RegistrationPair`.
+        TypeError: items that are not :class:`RegistrationPair`; ``require_pose`` not a bool.
         ValueError: an empty batch; a pair without ground truth when ``require_pose`` is True.
 
     Examples:
@@ -148,6 +149,7 @@ def collate_pairs(pairs: Any, *, require_pose: bool = True) -> PairBatch:
     """
     import torch
 
+    require_pose = check_bool(require_pose, "require_pose")
     if isinstance(pairs, RegistrationPair):
         pairs = [pairs]
     try:

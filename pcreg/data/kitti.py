@@ -439,7 +439,7 @@ class KITTIPairs(_BenchmarkPairs):
 
         With ``refine=True`` the transforms are the refined ones (computing those not yet cached: slow).
         """
-        if not with_transforms:
+        if not check_bool(with_transforms, "with_transforms"):
             return list(self.pairs)
         return [(r["seq"], r["target_frame"], r["source_frame"], self._transform(k, r)) for k, r in enumerate(self._records)]
 

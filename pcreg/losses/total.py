@@ -24,7 +24,7 @@ from typing import Any, Mapping
 import torch
 from torch import Tensor, nn
 
-from ..validation import check_scalar
+from ..validation import check_bool, check_scalar
 from ._common import check_tensor, gt_transform
 from .labels import _check_radii, candidate_labels, matching_weights, node_overlap
 from .terms import (_descriptor_loss_from_labels, correspondence_loss, inlier_loss, matching_nll_loss,
@@ -113,8 +113,7 @@ class LossConfig:
         for name, rng in spec.items():
             object.__setattr__(self, name, check_scalar(getattr(self, name), f"LossConfig.{name}", **rng))
         _check_radii(self.positive_radius, self.negative_radius)
-        if not isinstance(self.use_overlap_head, bool):
-            raise TypeError(f"LossConfig.use_overlap_head must be a bool, got {self.use_overlap_head!r}")
+        object.__setattr__(self, "use_overlap_head", check_bool(self.use_overlap_head, "LossConfig.use_overlap_head"))
 
     @classmethod
     def preset(cls, name: str) -> "LossConfig":
@@ -244,8 +243,7 @@ class MTPCRLoss(nn.Module):
         if missing:
             raise TypeError(f"output must have the MTPCROutput attributes; {type(output).__name__} lacks "
                             f"{', '.join(missing)}")
-        if not isinstance(pose, bool):
-            raise TypeError(f"pose must be a bool, got {pose!r}")
+        pose = check_bool(pose, "pose")
         target_nodes = check_tensor(output.target_nodes, "output.target_nodes", "(N, 3)", 2, last=3)
         T = gt_transform(T_target_source, target_nodes)
 

@@ -23,6 +23,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..validation import check_bool
 from ._checks import as_transforms, check_scenes, check_threshold, same_length, scene_mean
 from .pose import _as_infos, rmse_3dmatch, rotation_error, translation_error
 
@@ -258,8 +259,7 @@ def registration_recall(
         0.25
     """
     protocols, group = _resolve(protocol, rre_threshold, rte_threshold, rmse_threshold)
-    if not isinstance(return_mask, bool):
-        raise TypeError(f"return_mask must be a bool, got {return_mask!r}")
+    return_mask = check_bool(return_mask, "return_mask")
     rre, rte, err_rmse, scene_list = _prepare(T_est, T_gt, infos, scenes, protocols)
     recalls, masks = {}, {}
     for p in protocols:

@@ -49,7 +49,7 @@ from ..nn.compatibility import CompatibilityGraphFilter
 from ..nn.hybrid import BLOCKS, CROSS_ATTENTIONS
 from ..nn.keypoints import KeypointDetector
 from ..nn.matching import FineMatching, KeypointMatching, dual_softmax, mutual_nearest
-from ..validation import check_points, check_random_state
+from ..validation import check_bool, check_points, check_random_state
 
 __all__ = [
     "MTPCR",
@@ -202,6 +202,8 @@ class MTPCRConfig:
         bad = [o for o in self.orders if o not in ORDERS]
         if not self.orders or bad:
             raise ValueError(f"orders must be a non-empty list of {sorted(ORDERS)}, got {list(self.orders)}")
+        for name in ("order_indicator", "use_overlap_head"):
+            object.__setattr__(self, name, check_bool(getattr(self, name), name))
         if self.seed_criterion not in ("above", "below"):
             raise ValueError(f"seed_criterion must be 'above' or 'below', got {self.seed_criterion!r}")
         positive = ("hidden_dim", "num_heads", "num_blocks", "depth", "num_seeds", "spot_neighbors", "spot_k",

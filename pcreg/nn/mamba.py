@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..serialization import ORDERS, serialize
-from ..validation import check_option
+from ..validation import check_bool, check_option
 
 __all__ = ["MambaMixer", "MambaBlock", "MambaEncoder", "init_mamba_weights"]
 
@@ -420,7 +420,8 @@ class MambaEncoder(nn.Module):
             )
         else:
             self.ffns = None
-        self.final_norm = _make_norm(norm, d_model, 1e-5) if final_norm else None
+        order_indicator = check_bool(order_indicator, "order_indicator")
+        self.final_norm = _make_norm(norm, d_model, 1e-5) if check_bool(final_norm, "final_norm") else None
         init_mamba_weights(self, self.num_layers, n_residuals_per_layer=2 if self.ffns is not None else 1)
         if order_indicator:
             k = len(self.distinct_orders)

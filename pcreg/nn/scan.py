@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..validation import check_option, check_same_device
+from ..validation import check_bool, check_option, check_same_device
 
 __all__ = ["selective_scan", "selective_scan_ref", "scan_flops", "scan_backward_flops", "BACKENDS"]
 
@@ -161,6 +161,8 @@ def selective_scan_ref(
                  [0.5000, 0.8033, 0.9872]]])
     """
     nb, nd, nl, ns, kb, kc = _validate(u, delta, A, B, C, D, z, delta_bias)
+    delta_softplus = check_bool(delta_softplus, "delta_softplus")
+    return_last_state = check_bool(return_last_state, "return_last_state")
     ct = _compute_dtype(u, delta, A, B, C, D, z, delta_bias)
     dt = delta.to(ct)
     if delta_bias is not None:
@@ -427,7 +429,7 @@ def selective_scan(
     Raises:
         ValueError: on a shape mismatch (naming the argument), tensors on different devices, an unknown
             backend, or a backend that cannot run these inputs.
-        TypeError: on non-tensor, complex or non-floating inputs.
+        TypeError: on non-tensor, complex or non-floating inputs, or flags that are not bools.
 
     Shape:
         - u, delta, z: (B, D, L)
@@ -451,6 +453,8 @@ def selective_scan(
     """
     check_option(backend, "backend", BACKENDS)
     nb, nd, nl, ns, kb, kc = _validate(u, delta, A, B, C, D, z, delta_bias)
+    delta_softplus = check_bool(delta_softplus, "delta_softplus")
+    return_last_state = check_bool(return_last_state, "return_last_state")
     fast_dtype = all(x is None or x.dtype in (torch.float32, torch.float64) for x in (u, delta, A, B, C, D, z, delta_bias))
     if backend == "auto":
         if u.is_cuda and _cuda_scan_fn() is not None:

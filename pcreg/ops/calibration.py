@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from .._array import is_tensor
-from ..validation import check_scalar
+from ..validation import check_bool, check_scalar
 from . import _kernels as K
 from ._prep import check_grid_scale, offsets_of, positive, prepare_lengths, prepare_points
 from .neighbors import radius_counts
@@ -103,7 +103,7 @@ def calibrate_neighbor_limits(
     Raises:
         ValueError: no clouds, invalid clouds (see :func:`~pcreg.ops.grid_subsample`), non-positive
             parameters, ``keep_ratio`` outside (0, 1].
-        TypeError: ``clouds`` is not an array or an iterable of them.
+        TypeError: ``clouds`` is not an array or an iterable of them; ``voxelize_input`` not a bool.
 
     Example:
         >>> import numpy as np
@@ -119,6 +119,7 @@ def calibrate_neighbor_limits(
     mult = positive(radius_multiplier, "radius_multiplier")
     keep = check_scalar(keep_ratio, "keep_ratio", min=0.0, max=1.0, include_min=False)
     limit = check_scalar(max_clouds, "max_clouds", kind=int, min=1, allow_none=True)
+    voxelize_input = check_bool(voxelize_input, "voxelize_input")
     hists = [np.zeros(1, dtype=np.int64) for _ in range(levels)]
     seen = 0
     for points, lengths in _batches(clouds):

@@ -8,7 +8,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from .._array import to_numpy
-from ..validation import check_same_device, check_scalar
+from ..validation import check_bool, check_same_device, check_scalar
 from . import _kernels as K
 from ._prep import (
     Prepared,
@@ -134,7 +134,7 @@ def radius_neighbors(
         ValueError: NaN/inf, empty or misshaped points, non-positive radius or max_neighbors, lengths not
             summing to the number of points or describing different numbers of clouds, tensors on
             different devices, or a radius too small for the supports' extent (> 1e9 cells per axis).
-        TypeError: non-numeric input or non-integer max_neighbors.
+        TypeError: non-numeric input, non-integer max_neighbors, ``return_distances`` not a bool.
 
     Example:
         >>> import numpy as np
@@ -149,6 +149,7 @@ def radius_neighbors(
     s = prepare_points(supports, "supports")
     r = positive(radius, "radius")
     k = check_scalar(max_neighbors, "max_neighbors", kind=int, min=1, allow_none=True)
+    return_distances = check_bool(return_distances, "return_distances")
     ql, sl = prepare_pair_lengths(query_lengths, support_lengths, q.points.shape[0], s.points.shape[0])
     g = _build_grid(s.points, sl, r)
     groups = _group(q.points, ql, g)
@@ -396,7 +397,7 @@ class KDTree:
 
         Raises:
             ValueError: bad queries or lengths, non-positive radius or max_neighbors, another device.
-            TypeError: non-numeric input or non-integer max_neighbors.
+            TypeError: non-numeric input, non-integer max_neighbors, ``return_distances`` not a bool.
 
         Examples:
             >>> import numpy as np
@@ -409,6 +410,7 @@ class KDTree:
         q, ql = self._prepare_queries(queries, query_lengths)
         r = positive(radius, "radius")
         k = check_scalar(max_neighbors, "max_neighbors", kind=int, min=1, allow_none=True)
+        return_distances = check_bool(return_distances, "return_distances")
         if k is None:
             k = int(self._radius_counts(q.points, ql, r).max(initial=0))
         if k == 0:  # no neighbour anywhere: (Nq, 0), as radius_neighbors gives

@@ -28,6 +28,7 @@ from torch import Tensor, nn
 
 from ..losses import LOSS_TERMS, MTPCRLoss
 from ..metrics import rotation_error, translation_error
+from ..validation import check_bool
 from .checkpoint import load_checkpoint, save_checkpoint
 
 __all__ = ["Trainer", "TrainingState", "CHECKPOINT_NAME", "VALIDATION_RTE_VOXELS"]
@@ -349,10 +350,11 @@ class Trainer:
         Raises:
             ValueError: no pairs; a pair without ``T_target_source``; ``resume`` without ``checkpoint_dir``;
                 a checkpoint of another configuration or training recipe; too many unusable pairs in a row.
+            TypeError: ``resume`` is not a bool.
         """
         if len(train) == 0:
             raise ValueError("train has no pairs")
-        if resume:
+        if check_bool(resume, "resume"):
             self._resume()
         rank, world = _distributed()
         net: nn.Module = _LossModule(self.model, self.criterion)

@@ -97,6 +97,9 @@ def test_euler_convention():
     Rz = euler_to_rotation(0, 0, 10)
     np.testing.assert_allclose(R, Rz @ Ry @ Rx)
     np.testing.assert_allclose(Rx @ [0, 1.0, 0], [0, np.cos(np.pi / 6), np.sin(np.pi / 6)])
+    np.testing.assert_allclose(euler_to_rotation(np.pi / 6, 0, 0, degrees=False), Rx)
+    with pytest.raises(TypeError, match="degrees must be True or False"):
+        euler_to_rotation(30, 0, 0, degrees="no")
 
 
 def test_scale_scales_translation_and_radius(pair):

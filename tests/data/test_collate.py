@@ -90,3 +90,5 @@ def test_bad_inputs(pairs):
         collate_pairs([pairs[0], np.zeros((3, 3))])
     with pytest.raises(TypeError, match="pairs"):
         collate_pairs(3)
+    with pytest.raises(TypeError, match="require_pose must be True or False"):
+        collate_pairs(pairs, require_pose="no")

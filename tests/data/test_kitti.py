@@ -133,6 +133,8 @@ def test_pairs_and_ground_truth(kitti_root):
     expected = _reference_pairs(cam[:, :3, 3])  # selection on the cam0 positions, as FCGF
     assert expected and pairs.pairs == [(0, i, j) for i, j in expected]
     assert pairs.pair_list() == pairs.pairs
+    with pytest.raises(TypeError, match="with_transforms must be True or False"):
+        pairs.pair_list("no")
     assert len(pairs) == len(expected) and [m["name"] for m in pairs.metadata] == [f"00:{i}-{j}" for i, j in expected]
     for (i, j), pair in zip(expected, pairs):
         np.testing.assert_allclose(pair.T_target_source, invert_transform(poses[i]) @ poses[j], atol=1e-9)

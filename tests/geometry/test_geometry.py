@@ -166,6 +166,13 @@ def test_random_rotation_is_seeded_local_and_sized():
         G.random_rotation(rng="seed")
     with pytest.raises(ValueError, match="size must be >= 1"):
         G.random_rotation(size=0)
+    # a unit flag that is not a bool must not silently pick one unit
+    with pytest.raises(TypeError, match="degrees must be True or False"):
+        G.random_rotation(max_angle=30.0, degrees="radians")
+    with pytest.raises(TypeError, match="degrees must be True or False"):
+        G.random_transform(max_angle=30.0, degrees=0)
+    with pytest.raises(TypeError, match="degrees must be True or False"):
+        G.rotation_angle(np.eye(3), degrees="no")
 
 
 def test_random_rotation_is_haar_uniform():

@@ -122,8 +122,10 @@ def test_config_errors():
         LossConfig(spot_weight=-0.1)
     with pytest.raises(ValueError, match="negative_radius"):
         LossConfig(positive_radius=0.1, negative_radius=0.05)
-    with pytest.raises(TypeError, match="use_overlap_head"):
+    with pytest.raises(TypeError, match="LossConfig.use_overlap_head must be True or False"):
         LossConfig(use_overlap_head=1)
+    flag = LossConfig(use_overlap_head=np.bool_(True)).use_overlap_head
+    assert flag is True
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -219,8 +221,9 @@ def test_mtpcr_loss_errors():
     bad[:3, :3] *= 2
     with pytest.raises(ValueError, match="rigid"):
         MTPCRLoss("kitti")(out, bad)
-    with pytest.raises(TypeError, match="pose must be a bool"):
+    with pytest.raises(TypeError, match="pose must be True or False"):
         MTPCRLoss("kitti")(out, T, pose=1)
+    assert MTPCRLoss("kitti")(out, T, pose=np.bool_(False))["pose"].item() == 0
     out.matching_logits = out.matching_logits[:, :2]
     with pytest.raises(ValueError, match="matching_logits"):
         MTPCRLoss("kitti")(out, T)

@@ -162,5 +162,7 @@ def test_recall_input_errors():
     bad[2, 1, 1] = np.nan
     with pytest.raises(ValueError, match=r"T_est contains 1 NaN .*first in T_est\[2\]"):
         registration_recall(bad, T_gt, "kitti")
-    with pytest.raises(TypeError, match=r"return_mask must be a bool"):
+    with pytest.raises(TypeError, match=r"return_mask must be True or False"):
         registration_recall(T_est, T_gt, "kitti", return_mask="yes")
+    assert registration_recall(T_est, T_gt, "kitti", return_mask=np.bool_(False)) == \
+        registration_recall(T_est, T_gt, "kitti")

@@ -160,6 +160,13 @@ def test_bad_configs_name_the_field(changes, match):
         MTPCRConfig.preset("cpu-small", **changes)
 
 
+@pytest.mark.parametrize("field", ["order_indicator", "use_overlap_head"])
+def test_config_flags_must_be_bool(field):
+    with pytest.raises(TypeError, match=f"{field} must be True or False"):
+        MTPCRConfig.preset("cpu-small", **{field: "no"})
+    assert getattr(MTPCRConfig.preset("cpu-small", **{field: np.bool_(False)}), field) is False
+
+
 def test_bad_inputs():
     model = MTPCR(MTPCRConfig.preset("cpu-small", **SMALL))
     with pytest.raises(ValueError, match="unknown MT-PCR preset"):

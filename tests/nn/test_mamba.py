@@ -213,6 +213,11 @@ def test_encoder_bad_inputs():
         MambaEncoder(8, orders=["z", "peano"])
     with pytest.raises(TypeError, match="orders"):
         MambaEncoder(8, orders=[])
+    # a truthy string must not silently switch a flag on
+    with pytest.raises(TypeError, match="order_indicator must be True or False"):
+        MambaEncoder(8, order_indicator="no")
+    with pytest.raises(TypeError, match="final_norm must be True or False"):
+        MambaEncoder(8, final_norm=1)
     with pytest.raises(ValueError, match=r"features must have shape \(N, 8\)"):
         enc(f[:, :4], pts)
     with pytest.raises(ValueError, match="looks transposed"):

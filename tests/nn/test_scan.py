@@ -198,6 +198,11 @@ def test_bad_inputs():
         selective_scan(**{**x, "D": torch.zeros(5, dtype=torch.float64)})
     with pytest.raises(ValueError, match="u must have shape"):
         selective_scan(**{**x, "u": x["u"][0]})
+    for backend in ("auto", "reference"):
+        with pytest.raises(TypeError, match="delta_softplus must be True or False"):
+            selective_scan(**x, delta_softplus="no", backend=backend)
+        with pytest.raises(TypeError, match="return_last_state must be True or False"):
+            selective_scan(**x, return_last_state=1, backend=backend)
     with pytest.raises(TypeError, match="floating-point"):
         selective_scan(**{**x, "u": x["u"].long()})
     with pytest.raises(TypeError, match="complex"):

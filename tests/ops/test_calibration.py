@@ -84,6 +84,7 @@ def test_torch_clouds(clouds):
         (([np.zeros((4, 3))], 0.1, 2), {"keep_ratio": 1.5}, ValueError, "keep_ratio must be <= 1"),
         (([np.zeros((4, 3))], 0.1, 2), {"radius_multiplier": -1}, ValueError, "radius_multiplier"),
         (([np.zeros((4, 3))], 0.1, 2), {"max_clouds": 0}, ValueError, "max_clouds must be >= 1"),
+        (([np.zeros((4, 3))], 0.1, 2), {"voxelize_input": "yes"}, TypeError, "voxelize_input must be True or False"),
         (([np.zeros((3, 4))], 0.1, 2), {}, ValueError, "transposed"),
         (([(np.zeros((4, 3)), [1, 2])], 0.1, 2), {}, ValueError, "lengths must sum"),
         (([{"xyz": np.zeros((4, 3))}], 0.1, 2), {}, TypeError, "need a 'points' key"),

@@ -177,6 +177,8 @@ _P = np.random.default_rng(0).uniform(0, 1, (10, 3))
         (lambda: KDTree(_P, lengths=[5, 5]).knn(_P, 1, query_lengths=[6, 5]), ValueError, "query_lengths must sum"),
         (lambda: KDTree(_P).radius_neighbors(_P, 0.0, 4), ValueError, "radius must be > 0"),
         (lambda: KDTree(_P).radius_neighbors(_P, 0.1, 0), ValueError, "max_neighbors must be >= 1"),
+        (lambda: KDTree(_P).radius_neighbors(_P, 0.1, 4, return_distances="no"), TypeError,
+         "return_distances must be True or False"),
     ],
 )
 def test_bad_inputs(call, error, match):

@@ -262,6 +262,8 @@ def test_bad_inputs(fn, args, kwargs, error, match):
         (lambda: radius_neighbors(_P, _P, 0.1, 0), ValueError, "max_neighbors must be >= 1"),
         (lambda: radius_neighbors(_P, _P, 0.1, 2.5), TypeError, "max_neighbors must be an integer"),
         (lambda: radius_neighbors(_P, _P, 1e-10, 4), ValueError, "radius=1e-10 is too small"),
+        (lambda: radius_neighbors(_P, _P, 0.1, 4, return_distances=1), TypeError,
+         "return_distances must be True or False"),
         (lambda: knn(_P, _P, 0), ValueError, "k must be >= 1"),
         (lambda: knn(_P, _P, None), TypeError, "k must be an integer"),
     ],

@@ -116,6 +116,12 @@ def test_resume_needs_checkpoint_dir(toy_pairs):
         Trainer(toy_model(0), epochs=1, verbose=0).fit(toy_pairs, resume=True)
 
 
+def test_resume_must_be_a_flag(toy_pairs, tmp_path):
+    trainer = Trainer(toy_model(0), epochs=1, checkpoint_dir=tmp_path, verbose=0)
+    with pytest.raises(TypeError, match="resume must be True or False"):
+        trainer.fit(toy_pairs, resume="no")  # a truthy string must not resume
+
+
 def test_resume_without_checkpoint_starts_fresh(toy_pairs, tmp_path):
     trainer = Trainer(toy_model(0), epochs=1, max_steps_per_epoch=1, checkpoint_dir=tmp_path / "new", verbose=0)
     history = trainer.fit(toy_pairs, resume=True)
