@@ -240,11 +240,28 @@ class BaseRegistrator:
     def _register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None) -> RegistrationResult:
         raise NotImplementedError
 
+    def _sub_registrators(self) -> dict[str, BaseRegistrator]:
+        """The Registrators this one holds as parameters, by the subfolder their fitted state is saved in."""
+        return {name: value for name in self._get_param_names()
+                if isinstance(value := getattr(self, name), BaseRegistrator)}
+
     def _save_state(self, folder: Path) -> None:
-        """Write fitted state (weights) into ``folder``; learned subclasses override."""
+        """Write fitted state into ``folder``: here, that of the Registrators held (one subfolder each).
+
+        Learned subclasses override it to write their weights.
+        """
+        for name, reg in self._sub_registrators().items():
+            sub = folder / name
+            sub.mkdir()
+            reg._save_state(sub)
+            if not any(sub.iterdir()):
+                sub.rmdir()
 
     def _load_state(self, folder: Path) -> None:
         """Read fitted state written by :meth:`_save_state`."""
+        for name, reg in self._sub_registrators().items():
+            if (folder / name).is_dir():
+                reg._load_state(folder / name)
 
     # -- public API --------------------------------------------------------------------------------------
 
@@ -400,6 +417,8 @@ def _encode_value(value: Any, where: str) -> Any:
         return {"__registrator__": _describe(value)}
     if value is None or isinstance(value, (bool, int, float, str)):
         return value
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
     if isinstance(value, (np.integer, np.floating, np.bool_)):
         return value.item()
     if isinstance(value, tuple):

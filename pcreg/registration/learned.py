@@ -423,15 +423,7 @@ class MTPCRRegistrator(BaseRegistrator):
             NotFittedError: nothing to save yet.
         """
         self._check_is_fitted()
-        paths = {k: getattr(self, k) for k in ("weights", "checkpoint_dir")}
-        try:
-            for k, v in paths.items():
-                if isinstance(v, os.PathLike):
-                    setattr(self, k, os.fspath(v))
-            return super().save(path)
-        finally:
-            for k, v in paths.items():
-                setattr(self, k, v)
+        return super().save(path)
 
     def _save_state(self, folder: Path) -> None:
         import torch

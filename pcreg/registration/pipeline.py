@@ -82,6 +82,9 @@ class RegistrationPipeline(BaseRegistrator):
         for _, reg in self.steps:
             reg._check_is_fitted()
 
+    def _sub_registrators(self) -> dict[str, BaseRegistrator]:
+        return {f"step-{i}": reg for i, (_, reg) in enumerate(self.steps)}
+
     def _register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None) -> RegistrationResult:
         results, timings = [], {}
         current = init

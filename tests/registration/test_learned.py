@@ -212,6 +212,23 @@ def test_path_parameters_are_saved_as_strings(saved, tmp_path):
     assert reg.weights == saved  # the estimator's own parameters are untouched
 
 
+def test_a_pipeline_saves_its_learned_step(fitted, pairs, tmp_path):
+    from pcreg.registration import ICPRegistrator, RegistrationPipeline
+
+    pipe = RegistrationPipeline([("mtpcr", fitted), ("icp", ICPRegistrator(voxel_size=0.1))])
+    folder = pipe.save(tmp_path / "pipe")
+    assert (folder / "step-0" / WEIGHTS_NAME).is_file() and not (folder / "step-1").exists()
+    back = load(folder)
+    assert isinstance(back, RegistrationPipeline) and same_weights(weights_of(back.named_steps["mtpcr"]),
+                                                                   weights_of(fitted))
+    p = pairs[0]
+    np.testing.assert_array_equal(back.predict(p.source, p.target), pipe.predict(p.source, p.target))
+    unfitted = RegistrationPipeline([("mtpcr", toy()), ("icp", ICPRegistrator(voxel_size=0.1))])
+    with pytest.raises(NotFittedError):
+        unfitted.save(tmp_path / "unfitted")
+    assert not (tmp_path / "unfitted").exists()
+
+
 def test_unreadable_weights_file(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not torch")
     with pytest.raises(ValueError, match="not a readable weights file"):
