@@ -34,6 +34,7 @@ nav:
       - pcreg.registration: api/registration.md
       - pcreg.registration.learned: api/registration-learned.md
       - pcreg.registration.evaluation: api/registration-evaluation.md
+      - pcreg.registration.voting: api/registration-voting.md
       - pcreg.features: api/features.md
       - pcreg.serialization: api/serialization.md
       - pcreg.ops: api/ops.md

@@ -5,7 +5,10 @@ Methods, in one run on the same pairs:
 - **Open3D**: FPFH + Open3D RANSAC + Open3D point-to-plane ICP (``FPFHRansacRegistrator(engine="open3d")``);
 - **pcreg classical**: FPFH + pcreg's RANSAC + ICP (``engine="pcreg"``);
 - **MT-PCR**: ``MTPCRRegistrator.from_pretrained("cpu-small")`` (the shipped weights);
-- **MT-PCR + ICP**: the same, refined by pcreg's point-to-plane ICP (a ``RegistrationPipeline``).
+- **MT-PCR + ICP**: the same, refined by pcreg's point-to-plane ICP (a ``RegistrationPipeline``);
+- **MT-PCR + ICP, voting**: ``VotingRegistrator(MT-PCR, ICP)``, its defaults: eight views (the pair, the source
+  turned by 45 degrees both ways about x, y and z, the swapped pair), each refined by ICP, the pose most of
+  them agree on (2 degrees, one classical voxel). Eight times the cost.
 
 Data (none of it seen in training, see ``scripts/train_shipped_model.py``):
 
@@ -50,9 +53,10 @@ BANDS = {"30-90 %": (0.3, 0.9), "10-30 %": (0.1, 0.3)}
 SCAN_DATA_VOXEL = 1.0 / 80.0  # the data voxel the shipped model saw on diagonal-1 scans
 SYNTHETIC_VOXEL = 0.025
 RRE_MAX, RTE_MAX_VOXELS = 15.0, 12.0
-METHODS = ("open3d", "pcreg", "mtpcr", "mtpcr-icp")
+METHODS = ("open3d", "pcreg", "mtpcr", "mtpcr-icp", "mtpcr-vote")
+LEARNED = ("mtpcr", "mtpcr-icp", "mtpcr-vote")
 LABEL = {"open3d": "Open3D FPFH+RANSAC+ICP", "pcreg": "pcreg FPFH+RANSAC+ICP", "mtpcr": "MT-PCR (cpu-small)",
-         "mtpcr-icp": "MT-PCR + ICP"}
+         "mtpcr-icp": "MT-PCR + ICP", "mtpcr-vote": "MT-PCR + ICP, voting"}
 
 
 def make_pairs(per_group: int, max_rotation: float, *, scans: tuple[str, ...] = HELD_OUT_SCANS,
@@ -83,7 +87,7 @@ def make_pairs(per_group: int, max_rotation: float, *, scans: tuple[str, ...] = 
 
 
 def make_methods():
-    from pcreg.registration import ICPRegistrator, MTPCRRegistrator, RegistrationPipeline
+    from pcreg.registration import ICPRegistrator, MTPCRRegistrator, RegistrationPipeline, VotingRegistrator
     from pcreg.registration.classical import FPFHRansacRegistrator
 
     mtpcr = MTPCRRegistrator.from_pretrained("cpu-small", verbose=0)
@@ -93,6 +97,8 @@ def make_methods():
         "mtpcr": mtpcr,
         "mtpcr-icp": RegistrationPipeline([("mtpcr", MTPCRRegistrator.from_pretrained("cpu-small", verbose=0)),
                                            ("icp", ICPRegistrator(voxel_size=0.1))]),
+        "mtpcr-vote": VotingRegistrator(MTPCRRegistrator.from_pretrained("cpu-small", verbose=0),
+                                        ICPRegistrator(voxel_size=0.1)),
     }
 
 
@@ -101,8 +107,10 @@ def _configure(name: str, reg, voxel: float, data_voxel: float) -> None:
         reg.set_params(voxel_size=voxel)
     elif name == "mtpcr":
         reg.set_params(voxel_size=data_voxel)
-    else:
+    elif name == "mtpcr-icp":
         reg.set_params(mtpcr__voxel_size=data_voxel, icp__voxel_size=voxel)
+    else:
+        reg.set_params(registrator__voxel_size=data_voxel, refiner__voxel_size=voxel)
 
 
 def pose_errors(T, pair, voxel: float) -> tuple[float, float]:
@@ -183,21 +191,33 @@ def report(groups, rows, command: str, max_rotation: float, write: bool = True) 
     hi, lo = "30-90 %", "10-30 %"
     best_classical_hi = max(rec("open3d", hi), rec("pcreg", hi))
     best_classical_lo = max(rec("open3d", lo), rec("pcreg", lo))
-    best_mtpcr_hi = max(rec("mtpcr", hi), rec("mtpcr-icp", hi))
-    best_mtpcr_lo = max(rec("mtpcr", lo), rec("mtpcr-icp", lo))
-    t_mtpcr = summarise(rows, "mtpcr")["time"]
     t_o3d = summarise(rows, "open3d")["time"]
 
     def verdict(ok):
         return "met" if ok else "MISSED"
 
+    def per_config(fmt):
+        return ", ".join(f"{LABEL[m]} {fmt(m)}" for m in LEARNED)
+
+    def time_of(m):
+        return summarise(rows, m)["time"]
+
+    best_hi = max(LEARNED, key=lambda m: rec(m, hi))
+    fast = [m for m in LEARNED if time_of(m) <= t_o3d]
+    both = [m for m in fast if rec(m, hi) >= best_classical_hi and rec(m, lo) > best_classical_lo]
     targets = markdown_table(["target", "measured", "status"], [
-        ["30-90 %: MT-PCR recall >= best classical", f"{best_mtpcr_hi:.1%} vs {best_classical_hi:.1%}",
-         verdict(best_mtpcr_hi >= best_classical_hi)],
-        ["30-90 %: MT-PCR recall >= 90 %", f"{best_mtpcr_hi:.1%}", verdict(best_mtpcr_hi >= 0.9)],
-        ["10-30 %: MT-PCR recall > classical", f"{best_mtpcr_lo:.1%} vs {best_classical_lo:.1%}",
-         verdict(best_mtpcr_lo > best_classical_lo)],
-        ["median time / pair <= Open3D's", f"{1e3 * t_mtpcr:.0f} vs {1e3 * t_o3d:.0f} ms", verdict(t_mtpcr <= t_o3d)],
+        ["30-90 %: MT-PCR recall >= best classical",
+         f"{per_config(lambda m: f'{rec(m, hi):.1%}')} vs {best_classical_hi:.1%}",
+         verdict(rec(best_hi, hi) >= best_classical_hi)],
+        ["30-90 %: MT-PCR recall >= 90 %", f"best {rec(best_hi, hi):.1%} ({LABEL[best_hi]})",
+         verdict(rec(best_hi, hi) >= 0.9)],
+        ["10-30 %: MT-PCR recall > classical",
+         f"{per_config(lambda m: f'{rec(m, lo):.1%}')} vs {best_classical_lo:.1%}",
+         verdict(max(rec(m, lo) for m in LEARNED) > best_classical_lo)],
+        ["median time / pair <= Open3D's",
+         f"{per_config(lambda m: f'{1e3 * time_of(m):.0f}')} vs {1e3 * t_o3d:.0f} ms", verdict(bool(fast))],
+        ["one configuration meets both recall-vs-classical targets and the time target",
+         ", ".join(LABEL[m] for m in both) or "none", verdict(bool(both))],
     ])
     body = (
         f"Held-out pairs, rotations up to {max_rotation:g} degrees (see the script's docstring for the protocol). "

@@ -93,9 +93,18 @@ def _mtpcr_icp(voxel_size: float | None, seed: int, weights: str | None = None):
     return RegistrationPipeline([("mtpcr", reg), ("icp", ICPRegistrator(voxel_size=icp_voxel))])
 
 
+def _mtpcr_vote(voxel_size: float | None, seed: int, weights: str | None = None):
+    from .registration import ICPRegistrator, VotingRegistrator
+
+    reg = _load_mtpcr(voxel_size, seed, weights)
+    icp_voxel = voxel_size if voxel_size is not None else reg._model_config().voxel_size
+    return VotingRegistrator(reg, ICPRegistrator(voxel_size=icp_voxel))
+
+
 LEARNED_METHODS: dict[str, tuple[Callable[..., object], str]] = {
     "mtpcr": (_mtpcr, "learned: MT-PCR with the shipped cpu-small weights, or --weights FOLDER"),
     "mtpcr-icp": (_mtpcr_icp, "MT-PCR followed by point-to-plane ICP (a RegistrationPipeline)"),
+    "mtpcr-vote": (_mtpcr_vote, "MT-PCR + ICP from 8 turned starts, the pose most agree on (VotingRegistrator)"),
 }
 """Extra methods of ``pcreg evaluate --method``: name -> (factory(voxel_size, seed, weights), description)."""
 
@@ -472,7 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                          {**METHODS, **LEARNED_METHODS}.items())
                         + "\n" + spec_epilog)
     ev.add_argument("--method", choices=_all_methods(), required=True, help="registration method")
-    ev.add_argument("--weights", metavar="PATH", help="for mtpcr/mtpcr-icp: a folder written by pcreg train "
+    ev.add_argument("--weights", metavar="PATH", help="for the mtpcr methods: a folder written by pcreg train "
                                                       "(default: the shipped cpu-small weights)")
     ev.add_argument("--data", action="append", required=True, metavar="SPEC", help=data_help)
     ev.add_argument("--voxel-size", type=_positive_float, default=None,

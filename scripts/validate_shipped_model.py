@@ -53,28 +53,37 @@ def validation_pairs(scans: tuple[str, ...], per_scan: int, synthetic: int, band
                       per_scan=per_scan, bands=tuple(bands))
 
 
-def evaluate(reg, groups) -> tuple[dict, list[dict]]:
-    """{(dataset, band): (MT-PCR successes, MT-PCR + ICP successes, pairs)} and one record per pair."""
+def evaluate(reg, groups, vote: bool = False) -> tuple[dict, list[dict]]:
+    """{(dataset, band): (MT-PCR successes, MT-PCR + ICP successes, voting successes or None, pairs)}, and one
+    record per pair. With ``vote``, also MT-PCR + ICP in a :class:`~pcreg.registration.VotingRegistrator` (its
+    defaults: 8 views, agreement within 2 degrees and one classical voxel)."""
     from bench_accuracy import is_registered, pose_errors
 
-    from pcreg.registration import ICPRegistrator
+    from pcreg.registration import ICPRegistrator, VotingRegistrator
 
     out, records = {}, []
     for (dataset, band), items in groups.items():
-        alone = refined = 0
+        alone = refined = voted = 0
         for pair, voxel, data_voxel in items:
             reg.set_params(voxel_size=data_voxel)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 T = reg.register(pair.source, pair.target).transformation
                 T_icp = ICPRegistrator(voxel_size=voxel).register(pair.source, pair.target, init=T).transformation
+                T_vote = VotingRegistrator(reg, ICPRegistrator(voxel_size=voxel)).register(
+                    pair.source, pair.target).transformation if vote else None
             errors = pose_errors(T, pair, voxel), pose_errors(T_icp, pair, voxel)
             alone += is_registered(*errors[0])
             refined += is_registered(*errors[1])
-            records.append(dict(data=dataset, band=band, name=pair.name, overlap=float(pair.overlap),
-                                rre=float(errors[0][0]), rte_voxels=float(errors[0][1]),
-                                rre_icp=float(errors[1][0]), rte_icp_voxels=float(errors[1][1])))
-        out[(dataset, band)] = (alone, refined, len(items))
+            record = dict(data=dataset, band=band, name=pair.name, overlap=float(pair.overlap),
+                          rre=float(errors[0][0]), rte_voxels=float(errors[0][1]),
+                          rre_icp=float(errors[1][0]), rte_icp_voxels=float(errors[1][1]))
+            if vote:
+                e = pose_errors(T_vote, pair, voxel)
+                voted += is_registered(*e)
+                record.update(rre_vote=float(e[0]), rte_vote_voxels=float(e[1]))
+            records.append(record)
+        out[(dataset, band)] = (alone, refined, voted if vote else None, len(items))
     return out, records
 
 
@@ -90,6 +99,8 @@ def main(argv=None) -> int:
     ap.add_argument("--bands", nargs="+", default=["30-90 %", "10-30 %"], choices=["30-90 %", "10-30 %"])
     ap.add_argument("--max-rotation", type=float, default=60.0)
     ap.add_argument("--threads", type=int, default=1, help="torch and numba threads (default 1)")
+    ap.add_argument("--vote", action="store_true",
+                    help="also measure MT-PCR + ICP in a VotingRegistrator (8 views: about 8 times slower)")
     ap.add_argument("--pose-hypotheses", type=int, default=None,
                     help="override MTPCRConfig.pose_hypotheses (0: CAST's single weighted SVD)")
     args = ap.parse_args(argv)
@@ -126,11 +137,13 @@ def main(argv=None) -> int:
             reg.model_.load_state_dict(ckpt_data["model"])
             st = ckpt_data["state"]
             name = f"{name} (epoch {st['epoch']}, step {st['global_step']})"
-        counts, pair_records = evaluate(reg, groups)
+        counts, pair_records = evaluate(reg, groups, vote=args.vote)
         records.extend(dict(model=name, **r) for r in pair_records)
-        for (dataset, band), (alone, refined, n) in counts.items():
-            rows.append([name, dataset, band, n, f"{alone} ({alone / n:.1%})", f"{refined} ({refined / n:.1%})"])
-    print(markdown_table(["model", "data", "overlap", "pairs", "MT-PCR", "MT-PCR + ICP"], rows))
+        for (dataset, band), (alone, refined, voted, n) in counts.items():
+            rows.append([name, dataset, band, n, f"{alone} ({alone / n:.1%})", f"{refined} ({refined / n:.1%})"]
+                        + ([f"{voted} ({voted / n:.1%})"] if args.vote else []))
+    print(markdown_table(["model", "data", "overlap", "pairs", "MT-PCR", "MT-PCR + ICP"]
+                         + (["MT-PCR + ICP, voting"] if args.vote else []), rows))
     if args.pairs_json is not None:
         write_text_atomic(args.pairs_json, json.dumps(records, indent=1) + "\n")
     return 0

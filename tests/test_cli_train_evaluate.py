@@ -20,7 +20,7 @@ def test_help_lists_methods_and_specs():
         proc = run(command, "--help")
         assert proc.returncode == 0 and f"usage: pcreg {command}" in proc.stdout
         assert "synthetic:N[:seed]" in proc.stdout and "3dmatch:ROOT[:benchmark]" in proc.stdout
-    assert "mtpcr-icp" in run("evaluate", "--help").stdout
+    assert "mtpcr-icp" in run("evaluate", "--help").stdout and "mtpcr-vote" in run("evaluate", "--help").stdout
 
 
 def test_evaluate_icp_on_lidar_prints_table_and_writes_json(tmp_path, capsys):
@@ -81,6 +81,7 @@ def test_bad_arguments_exit_2():
     assert exc.value.code == 2
 
 
+@pytest.mark.filterwarnings("ignore::pcreg.exceptions.ConvergenceWarning")  # ICP from an untrained model's poses
 def test_train_writes_a_loadable_folder_that_evaluate_uses(tmp_path, capsys):
     from pcreg.registration import MTPCRRegistrator, load
 
@@ -95,6 +96,11 @@ def test_train_writes_a_loadable_folder_that_evaluate_uses(tmp_path, capsys):
     assert code == 0
     record = json.loads((tmp_path / "r.json").read_text())["records"][0]
     assert record["num_coarse_correspondences"] > 0 and record["patch_inlier_ratio"] is not None
+    code = cli.main(["evaluate", "--method", "mtpcr-vote", "--weights", str(out), "--data", "synthetic:1",
+                     "--voxel-size", "0.025", "-q", "--json", str(tmp_path / "v.json")])
+    assert code == 0
+    record = json.loads((tmp_path / "v.json").read_text())["records"][0]
+    assert record["num_coarse_correspondences"] > 0  # the chosen view's MT-PCR correspondences are scored
 
 
 @pytest.mark.slow

@@ -13,6 +13,7 @@ PUBLIC_MODULES = ("serialization", "ops", "geometry", "solvers", "metrics", "dat
                   "nn.kpconv", "nn.backbone", "nn.flops", "nn.keypoints", "nn.matching", "nn.compatibility",
                   "nn.coarse", "losses", "models", "models.mtpcr", "data.synthetic", "data.augment", "data.collate",
                   "data.threedmatch", "data.kitti", "data.eth", "registration.evaluation", "registration.learned",
+                  "registration.voting",
                   "training")
 BLOCK = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
 

@@ -10,6 +10,7 @@ from .base import BaseRegistrator, RegistrationResult, as_points, load
 from .classical import FPFHRansacRegistrator, ICPRegistrator
 from .evaluation import EvaluationReport, evaluate
 from .pipeline import RegistrationPipeline
+from .voting import VotingRegistrator
 
 if TYPE_CHECKING:
     from .learned import MTPCRRegistrator
@@ -18,6 +19,7 @@ __all__ = [
     "BaseRegistrator",
     "RegistrationResult",
     "RegistrationPipeline",
+    "VotingRegistrator",
     "FPFHRansacRegistrator",
     "ICPRegistrator",
     "MTPCRRegistrator",

@@ -79,6 +79,7 @@ class RegistrationPipeline(BaseRegistrator):
             reg.fit(pairs)
 
     def _check_is_fitted(self) -> None:
+        self._validate_params()  # the steps' types first
         for _, reg in self.steps:
             reg._check_is_fitted()
 

@@ -129,6 +129,17 @@ def test_pipeline_scores_the_learned_steps_keypoints(pairs):
     assert report.summary["patch_inlier_ratio"] == pytest.approx(0.5)
 
 
+def test_voting_scores_the_chosen_views_keypoints(pairs):
+    from pcreg.registration import VotingRegistrator
+
+    # two views (given, swap) answering the first output; whichever wins, its keypoints (the swapped view's
+    # turned back) are scored
+    vote = VotingRegistrator(FakeRegistrator([OUTPUTS[0], OUTPUTS[0]]), axes="", translation_tolerance=0.05)
+    report = evaluate(vote, pairs[:1], num_correspondences=(2,))
+    assert report.records[0]["num_correspondences"] == 4
+    assert report.summary["patch_inlier_ratio"] == pytest.approx(0.5)
+
+
 def test_json_round_trip_and_markdown(pairs, tmp_path):
     report = evaluate(FakeRegistrator(OUTPUTS), pairs, num_correspondences=(2, 4))
     path = report.to_json(tmp_path / "sub" / "report.json")

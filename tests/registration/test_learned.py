@@ -229,6 +229,20 @@ def test_a_pipeline_saves_its_learned_step(fitted, pairs, tmp_path):
     assert not (tmp_path / "unfitted").exists()
 
 
+@pytest.mark.filterwarnings("ignore::pcreg.exceptions.ConvergenceWarning")
+def test_voting_over_mtpcr_views_is_deterministic_and_saves_the_weights(fitted, pairs, tmp_path):
+    from pcreg.registration import ICPRegistrator, VotingRegistrator
+
+    vote = VotingRegistrator(fitted, ICPRegistrator(voxel_size=2 * VOXEL), axes="z")
+    p = pairs[0]
+    result = vote.register(p.source, p.target)
+    assert [v["name"] for v in result.info["views"]] == ["given", "z+", "z-", "swap"]
+    assert result.info["chosen"] in {"given", "z+", "z-", "swap"}
+    back = load(vote.save(tmp_path / "vote"))
+    assert same_weights(weights_of(back.registrator), weights_of(fitted))
+    np.testing.assert_array_equal(back.predict(p.source, p.target), result.transformation)
+
+
 def test_unreadable_weights_file(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not torch")
     with pytest.raises(ValueError, match="not a readable weights file"):
