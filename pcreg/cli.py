@@ -85,20 +85,25 @@ def _mtpcr(voxel_size: float | None, seed: int, weights: str | None = None):
     return _load_mtpcr(voxel_size, seed, weights)
 
 
-def _mtpcr_icp(voxel_size: float | None, seed: int, weights: str | None = None):
-    from .registration import ICPRegistrator, RegistrationPipeline
+def _mtpcr_and_icp(voxel_size: float | None, seed: int, weights: str | None):
+    """MT-PCR and a point-to-plane ICP at the data's voxel (the model's own when ``voxel_size`` is None)."""
+    from .registration import ICPRegistrator
 
     reg = _load_mtpcr(voxel_size, seed, weights)
-    icp_voxel = voxel_size if voxel_size is not None else reg._model_config().voxel_size
-    return RegistrationPipeline([("mtpcr", reg), ("icp", ICPRegistrator(voxel_size=icp_voxel))])
+    return reg, ICPRegistrator(voxel_size=voxel_size if voxel_size is not None else reg._model_config().voxel_size)
+
+
+def _mtpcr_icp(voxel_size: float | None, seed: int, weights: str | None = None):
+    from .registration import RegistrationPipeline
+
+    reg, icp = _mtpcr_and_icp(voxel_size, seed, weights)
+    return RegistrationPipeline([("mtpcr", reg), ("icp", icp)])
 
 
 def _mtpcr_vote(voxel_size: float | None, seed: int, weights: str | None = None):
-    from .registration import ICPRegistrator, VotingRegistrator
+    from .registration import VotingRegistrator
 
-    reg = _load_mtpcr(voxel_size, seed, weights)
-    icp_voxel = voxel_size if voxel_size is not None else reg._model_config().voxel_size
-    return VotingRegistrator(reg, ICPRegistrator(voxel_size=icp_voxel))
+    return VotingRegistrator(*_mtpcr_and_icp(voxel_size, seed, weights))
 
 
 LEARNED_METHODS: dict[str, tuple[Callable[..., object], str]] = {
