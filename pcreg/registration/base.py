@@ -235,7 +235,9 @@ class BaseRegistrator:
         """Check parameter values; raise ValueError/TypeError naming the parameter. Called by fit/register."""
 
     def _fit(self, pairs: Sequence[Any] | None) -> None:
-        """Training. Learned subclasses override; classical ones need nothing."""
+        """Training: here, fitting the Registrators held. Learned subclasses override."""
+        for reg in self._sub_registrators().values():
+            reg.fit(pairs)
 
     def _register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None) -> RegistrationResult:
         raise NotImplementedError
@@ -271,6 +273,8 @@ class BaseRegistrator:
                 f"this {type(self).__name__} is not fitted yet; call fit(...) with training pairs or "
                 "weights, or load a saved one with pcreg.registration.load(path)"
             )
+        for reg in self._sub_registrators().values():
+            reg._check_is_fitted()
 
     def fit(self, pairs: Sequence[Any] | None = None) -> "BaseRegistrator":
         """Validate the parameters and, for learned methods, train on ``pairs``. Returns ``self``."""

@@ -74,16 +74,8 @@ class RegistrationPipeline(BaseRegistrator):
             self.steps = [(n, replaced.get(n, r)) for n, r in self.steps]
         return super().set_params(**params) if params else self
 
-    def _fit(self, pairs: Any) -> None:
-        for _, reg in self.steps:
-            reg.fit(pairs)
-
-    def _check_is_fitted(self) -> None:
-        self._validate_params()  # the steps' types first
-        for _, reg in self.steps:
-            reg._check_is_fitted()
-
     def _sub_registrators(self) -> dict[str, BaseRegistrator]:
+        self._validate_params()  # the steps' types first: a bad step gets its message, not an AttributeError
         return {f"step-{i}": reg for i, (_, reg) in enumerate(self.steps)}
 
     def _register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None) -> RegistrationResult:

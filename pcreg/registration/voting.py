@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 
-from ..geometry import axis_angle_to_rotation, invert_transform
+from ..geometry import axis_angle_to_rotation, invert_transform, make_transform, rotation_angle
 from ..validation import check_bool, check_scalar
 from .base import BaseRegistrator, RegistrationResult
 
@@ -118,19 +118,6 @@ class VotingRegistrator(BaseRegistrator):
         self._validate_params()
         return ["given", *(f"{a}{s}" for a in self.axes for s in "+-"), *(["swap"] if self.swap else [])]
 
-    # -- fitting ---------------------------------------------------------------------------------------
-
-    def _fit(self, pairs: Any) -> None:
-        self.registrator.fit(pairs)
-        if self.refiner is not None:
-            self.refiner.fit(pairs)
-
-    def _check_is_fitted(self) -> None:
-        self._validate_params()  # the types first: a bad registrator gets its message, not an AttributeError
-        self.registrator._check_is_fitted()
-        if self.refiner is not None:
-            self.refiner._check_is_fitted()
-
     # -- registration ----------------------------------------------------------------------------------
 
     def _register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None) -> RegistrationResult:
@@ -188,10 +175,7 @@ def _turned(name: str, angle: float, centroid: np.ndarray) -> np.ndarray:
     axis = np.zeros(3)
     axis["xyz".index(name[0])] = math.radians(angle) * (1.0 if name[1] == "+" else -1.0)
     R = axis_angle_to_rotation(axis)
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = centroid - R @ centroid
-    return T
+    return make_transform(R, centroid - R @ centroid)
 
 
 def pose_agreement(poses: Sequence[np.ndarray] | np.ndarray, rotation_tolerance: float,
@@ -222,7 +206,7 @@ def pose_agreement(poses: Sequence[np.ndarray] | np.ndarray, rotation_tolerance:
     rot = check_scalar(rotation_tolerance, "rotation_tolerance", min=0.0, include_min=False)
     trans = check_scalar(translation_tolerance, "translation_tolerance", min=0.0, include_min=False)
     R, t = P[:, :3, :3], P[:, :3, 3]
-    cos = (np.einsum("aji,bji->ab", R, R) - 1.0) / 2.0  # trace(R_a^T R_b)
-    angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    relative = np.einsum("aji,bjk->abik", R, R).reshape(-1, 3, 3)  # R_a^T R_b
+    angle = np.asarray(rotation_angle(relative)).reshape(len(P), len(P))
     dist = np.linalg.norm(t[:, None] - t[None], axis=-1)
     return (angle < rot) & (dist < trans)
