@@ -48,6 +48,10 @@ class VotingRegistrator(BaseRegistrator):
     results, the swapped view's turned back to this pair, so :func:`~pcreg.registration.evaluate` scores its
     correspondences) and ``info["timings"]`` (``views``, ``vote``).
 
+    Shape:
+        source (N, 3), target (M, 3), ``init`` and the result's ``transformation`` (4, 4); ``info["views"]``
+        poses (4, 4) each.
+
     Examples:
         >>> import numpy as np
         >>> from pcreg.geometry import make_transform, random_rotation
