@@ -22,6 +22,7 @@ nav:
       - Serialization: guide/serialization.md
       - Neural building blocks: guide/neural-blocks.md
       - The MT-PCR network: guide/mtpcr.md
+      - Using the authors' checkpoints: guide/upstream.md
       - Training losses: guide/losses.md
       - Training: guide/training.md
       - Evaluation: guide/evaluation.md

@@ -14,7 +14,7 @@ indicator, is the reference of all the ablations):
   at or above 0.3 x the maximum (``"above"``, pcreg's default, the stated idea) vs below it (``"below"``,
   what CAST's code does).
 
-Recipe, the same for every configuration: shared overrides ``max_points=1500``, ``num_blocks=3``;
+Recipe, the same for every configuration: shared overrides ``backbone.max_points=1500``, ``coarse.num_blocks=3``;
 :class:`pcreg.registration.learned.MTPCRRegistrator` with ``voxel_size=0.025``, ``--steps`` optimizer
 steps (batch of one pair) split into ``--epochs`` epochs of ``steps / epochs`` pairs
 (``max_steps_per_epoch``), the first epoch teacher-forced without the pose loss (``pretrain_epochs=1``),
@@ -39,7 +39,7 @@ Sizing: the default of 72 steps (4 epochs of 18 pairs) keeps the full run of 8 c
 minutes on one thread. A first 20-step MT-PCR trial took about 2.4 s per training step on one thread of a
 2-core Xeon that was also running another training job; the full default run then took 18.4 minutes there
 (84-161 s of training per configuration, 319 s for the geometric block, 7-14 s for the 16 held-out pairs).
-``--quick`` also lowers ``max_points`` to 600 (a smoke run of the machinery, not a measurement).
+``--quick`` also lowers ``backbone.max_points`` to 600 (a smoke run of the machinery, not a measurement).
 
 Such short training ranks the configurations by how fast they learn on tiny data, not by their final
 accuracy: read the table as a sanity check of the ablation machinery and of trends, not as the paper's
@@ -68,8 +68,8 @@ import _common  # noqa: E402
 from _common import markdown_table, set_threads, write_report  # noqa: E402
 
 VOXEL = 0.025
-BASE_OVERRIDES = dict(max_points=1500, num_blocks=3)
-RECIPE = dict(lr=3e-4, weight_decay=1e-4, lr_step=2, lr_gamma=0.8, grad_clip=0.5, pretrain_epochs=1, random_state=0)
+BASE_OVERRIDES = dict(backbone__max_points=1500, coarse__num_blocks=3)
+RECIPE = dict(preset="cpu-small", lr=3e-4, weight_decay=1e-4, lr_step=2, lr_gamma=0.8, grad_clip=0.5, pretrain_epochs=1)
 DATA = dict(overlap_range=(0.3, 0.9), max_rotation=30.0)
 TRAIN_SEED, EVAL_SEED = 21, 22
 PIR_RADIUS = 0.1  # metres: 4 voxels, about the level-2 node spacing
@@ -79,14 +79,14 @@ RRE_MAX, RTE_MAX = 15.0, 0.3
 # name -> (ablation, label, config change)
 CONFIGS = {
     "mtpcr": ("a, b, c", "MT-PCR: hybrid, z-order, no indicator", {}),
-    "mamba": ("a", "Mamba only", dict(block="mamba")),
-    "transformer": ("a", "Transformer only", dict(block="transformer")),
-    "geometric": ("a", "CAST geometric self-attention", dict(block="geometric")),
-    "hilbert": ("b", "hybrid, Hilbert order", dict(orders=("hilbert",) * 3)),
-    "xyz": ("b", "hybrid, xyz (lexicographic) order", dict(orders=("xyz",) * 3)),
-    "indicator": ("c", "hybrid, z-order, order indicator on", dict(order_indicator=True)),
+    "mamba": ("a", "Mamba only", dict(coarse__block="mamba")),
+    "transformer": ("a", "Transformer only", dict(coarse__block="transformer")),
+    "geometric": ("a", "CAST geometric self-attention", dict(coarse__block="geometric")),
+    "hilbert": ("b", "hybrid, Hilbert order", dict(coarse__orders=("hilbert",) * 3)),
+    "xyz": ("b", "hybrid, xyz (lexicographic) order", dict(coarse__orders=("xyz",) * 3)),
+    "indicator": ("c", "hybrid, z-order, order indicator on", dict(coarse__order_indicator=True)),
     "seeds-below": ("d", "hybrid, seeds below the compatibility threshold (CAST's code)",
-                    dict(seed_criterion="below")),
+                    dict(coarse__seed_criterion="below")),
 }
 DEFAULT_CONFIGS = ("mtpcr", "mamba", "transformer", "geometric", "hilbert", "xyz", "indicator", "seeds-below")
 QUICK_CONFIGS = ("mtpcr", "transformer")
@@ -98,8 +98,8 @@ def make_registrator(name: str, epochs: int, steps_per_epoch: int, base: dict = 
     from pcreg.registration.learned import MTPCRRegistrator
 
     config = dict(preset="cpu-small", **base, **CONFIGS[name][2])
-    return MTPCRRegistrator(config=config, voxel_size=VOXEL, epochs=epochs, max_steps_per_epoch=steps_per_epoch,
-                            verbose=0, **RECIPE)
+    recipe = dict(RECIPE, epochs=epochs, max_steps_per_epoch=steps_per_epoch)
+    return MTPCRRegistrator(config=config, recipe=recipe, voxel_size=VOXEL, verbose=0, random_state=0)
 
 
 def evaluate(reg, pairs) -> dict:
@@ -162,7 +162,7 @@ def main(argv=None) -> int:
     per_epoch = steps // epochs
     names = list(args.configs or (QUICK_CONFIGS if args.quick else DEFAULT_CONFIGS))
 
-    base = dict(BASE_OVERRIDES, max_points=QUICK_MAX_POINTS) if args.quick else dict(BASE_OVERRIDES)
+    base = dict(BASE_OVERRIDES, backbone__max_points=QUICK_MAX_POINTS) if args.quick else dict(BASE_OVERRIDES)
     set_threads(args.threads)
     from pcreg.data import SyntheticScenes
     from pcreg.models import MTPCRConfig
@@ -193,8 +193,8 @@ def main(argv=None) -> int:
         f"Each configuration trained from scratch with the same recipe and data: {steps} steps (one pair "
         f"each) in {epochs} epochs of {per_epoch} pairs, the first teacher-forced; AdamW lr {RECIPE['lr']}, "
         f"weight decay {RECIPE['weight_decay']}, lr x {RECIPE['lr_gamma']} every {RECIPE['lr_step']} epochs, "
-        f"gradient clip {RECIPE['grad_clip']}, seed {RECIPE['random_state']}; the `cpu-small` preset with "
-        f"max_points {base['max_points']}, {base['num_blocks']} coarse blocks, "
+        f"gradient clip {RECIPE['grad_clip']}, seed 0; the `cpu-small` preset with "
+        f"max_points {base['backbone__max_points']}, {base['coarse__num_blocks']} coarse blocks, "
         f"voxel_size {VOXEL} m.",
         "",
         f"Trained on the first {per_epoch} pairs of `SyntheticScenes(random_state={TRAIN_SEED}, "
@@ -202,7 +202,8 @@ def main(argv=None) -> int:
         f"cameras, metres, 2.5 cm voxels; {int(sizes.min())}-{int(sizes.max())} points per cloud); evaluated "
         f"on {len(test)} held-out pairs of the same generator with `random_state={EVAL_SEED}`, with the "
         f"preset's inference (initial pose chosen among "
-        f"{MTPCRConfig.preset('cpu-small', **base).pose_hypotheses} pose hypotheses, `pose_hypotheses`).",
+        f"{MTPCRConfig.preset('cpu-small', **base).inference.num_hypotheses} pose hypotheses, "
+        "`inference.pose=\"hypotheses\"`).",
         "",
         f"PIR: coarse node correspondences within {PIR_RADIUS} m under the ground truth; IR: keypoint "
         f"correspondences with residual < {IR_THRESHOLD} m among the {IR_TOP_K} with the highest inlier "

@@ -15,7 +15,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -317,8 +317,14 @@ def load_data(specs: Sequence[str], *, seed: int = 0, voxel_size: float | None =
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from .registration.evaluation import evaluate
+    from .registration.evaluation import EVALUATION_CONVENTIONS, evaluate
 
+    convention = None
+    if args.convention is not None:
+        if args.convention not in EVALUATION_CONVENTIONS:
+            raise _Failure(f"unknown --convention {args.convention!r}; choose one of "
+                           f"{', '.join(EVALUATION_CONVENTIONS)}")
+        convention = EVALUATION_CONVENTIONS[args.convention]
     if args.method in LEARNED_METHODS:
         registrator = LEARNED_METHODS[args.method][0](args.voxel_size, args.seed, args.weights)
     elif args.method in METHODS:
@@ -329,8 +335,11 @@ def _evaluate(args: argparse.Namespace) -> int:
     else:  # argparse's choices normally catch this
         raise _Failure(f"unknown method {args.method!r}; choose one of {', '.join(_all_methods())}")
     pairs = load_data(args.data, seed=args.seed, voxel_size=args.voxel_size)
+    if convention is not None and isinstance(pairs, _ConcatPairs):  # each 3dmatch spec gets the pair list
+        pairs = _ConcatPairs([convention.select(part) for part in pairs.parts])
     report = evaluate(registrator, pairs, protocol=args.protocol, rre_threshold=args.rre_threshold,
                       rte_threshold=args.rte_threshold, inlier_threshold=args.inlier_threshold,
+                      fmr_threshold=args.fmr_threshold, convention=convention,
                       method=args.method, verbose=0 if args.quiet else 1)
     print(report.to_markdown())
     if args.json:
@@ -364,30 +373,51 @@ def _cell(value) -> str:
     return str(value)
 
 
-def _train_config(args: argparse.Namespace):
+def _json_or_name(value: str, flag: str, names: Any, what: str) -> str | dict:
+    """A preset name, or the JSON object in the file ``value`` (ending in .json)."""
     import json
 
-    config: str | dict = args.config
-    if args.config.endswith(".json"):
-        path = Path(args.config)
+    if value.endswith(".json"):
+        path = Path(value)
         if not path.is_file():
-            raise _Failure(f"--config {args.config}: file does not exist")
+            raise _Failure(f"{flag} {value}: file does not exist")
         try:
-            config = json.loads(path.read_text())
+            loaded = json.loads(path.read_text())
         except json.JSONDecodeError as exc:
-            raise _Failure(f"--config {args.config}: not valid JSON ({exc})") from None
-        if not isinstance(config, dict):
-            raise _Failure(f"--config {args.config}: expected a JSON object of MTPCRConfig fields")
-    else:
-        from .models import CONFIG_PRESETS
+            raise _Failure(f"{flag} {value}: not valid JSON ({exc})") from None
+        if not isinstance(loaded, dict):
+            raise _Failure(f"{flag} {value}: expected a JSON object of {what}")
+        return loaded
+    if value not in names:
+        raise _Failure(f"unknown {flag} {value!r}; choose a preset ({', '.join(sorted(names))}) or a .json file of "
+                       f"{what}")
+    return value
 
-        if args.config not in CONFIG_PRESETS:
-            raise _Failure(f"unknown --config {args.config!r}; choose a preset ({', '.join(sorted(CONFIG_PRESETS))}) "
-                           "or a .json file of MTPCRConfig fields")
-    if args.max_points is not None:
-        config = {"preset": config, "max_points": args.max_points} if isinstance(config, str) \
-            else {**config, "max_points": args.max_points}
-    return config
+
+def _train_config(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The configuration tree and the training recipe the ``train`` arguments ask for."""
+    from .models import PRESETS, MTPCRConfig
+    from .training import RECIPES, TrainingRecipe, as_recipe
+
+    raw = _json_or_name(args.config, "--config", PRESETS, "MTPCRConfig sections")
+    try:
+        config = MTPCRConfig.preset(raw) if isinstance(raw, str) else MTPCRConfig.from_dict(raw)
+        if args.max_points is not None:
+            config = config.replace(backbone__max_points=args.max_points)
+    except (TypeError, ValueError) as exc:
+        raise _Failure(f"--config {args.config}: {exc}") from None
+    name = args.recipe or (args.config if args.config in RECIPES else None)
+    raw_recipe = None if name is None else _json_or_name(name, "--recipe", RECIPES, "TrainingRecipe fields")
+    try:
+        recipe = TrainingRecipe() if raw_recipe is None else as_recipe(raw_recipe)
+        changes = {k: v for k, v in (("epochs", args.epochs), ("lr", args.lr),
+                                     ("max_steps_per_epoch", args.max_steps_per_epoch)) if v is not None}
+        if args.augmentation is not None:
+            changes["augmentation"] = None if args.augmentation == "none" else args.augmentation
+        recipe = recipe.replace(**changes)
+    except (TypeError, ValueError) as exc:
+        raise _Failure(f"--recipe: {exc}") from None
+    return config, recipe
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -397,7 +427,7 @@ def _train(args: argparse.Namespace) -> int:
 
     if args.weights is not None and args.weights not in PRETRAINED and not Path(args.weights).exists():
         raise _Failure(f"--weights {args.weights}: does not exist")
-    config = _train_config(args)
+    config, recipe = _train_config(args)
     pairs = load_data(args.data, seed=args.seed, voxel_size=args.voxel_size, kitti_split="train")
     validation = None if not args.validation else load_data(args.validation, seed=args.seed + 1,
                                                              voxel_size=args.voxel_size, kitti_split="val")
@@ -406,9 +436,8 @@ def _train(args: argparse.Namespace) -> int:
 
     rank, world = init_distributed()
     reg = MTPCRRegistrator(
-        config=config, weights=args.weights, voxel_size=args.voxel_size, epochs=args.epochs, lr=args.lr,
-        checkpoint_dir=args.checkpoint_dir, max_time=args.max_time, max_steps_per_epoch=args.max_steps_per_epoch,
-        augmentation=args.augmentation, device=args.device, random_state=args.seed,
+        config=config, recipe=recipe, weights=args.weights, voxel_size=args.voxel_size,
+        checkpoint_dir=args.checkpoint_dir, max_time=args.max_time, device=args.device, random_state=args.seed,
         verbose=0 if (args.quiet or rank != 0) else 1,
     )
     reg.fit(pairs, validation=validation, resume=args.resume)
@@ -497,6 +526,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--rte-threshold", type=_positive_float, help="data units; replaces the protocol's")
     ev.add_argument("--inlier-threshold", type=_positive_float,
                     help="correspondence inlier distance of IR/FMR, data units (default 0.1)")
+    ev.add_argument("--fmr-threshold", type=_positive_float,
+                    help="FMR counts a pair when its inlier ratio exceeds this (default 0.05, or the convention's)")
+    ev.add_argument("--convention", metavar="NAME",
+                    help="a paper's 3DMatch evaluation: cast (FMR 0.05, CAST's 1279 pairs) or mtpcr (FMR 0.1, "
+                         "MT-PCR's 7-scene list of 830 pairs); sets the protocol, pair list and thresholds "
+                         "not given (see pcreg.registration.evaluation.EVALUATION_CONVENTIONS)")
     ev.add_argument("--json", metavar="OUT.json", help="also write the full report (per-pair records) here")
     ev.add_argument("--seed", type=int, default=0, help="random_state of methods and generated data (default 0)")
     ev.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -507,18 +542,22 @@ def build_parser() -> argparse.ArgumentParser:
                                     "train ...; rank 0 saves) and print the per-epoch history.",
                         formatter_class=argparse.RawDescriptionHelpFormatter, epilog=spec_epilog)
     tr.add_argument("--config", default="cpu-small",
-                    help="MT-PCR preset (cpu-small, 3dmatch, kitti) or a .json of MTPCRConfig fields")
+                    help="MT-PCR preset (cpu-small, 3dmatch, kitti, cast-3dmatch, ...; see pcreg.models.PRESETS) or "
+                         "a .json of MTPCRConfig sections (MTPCRConfig.to_dict())")
+    tr.add_argument("--recipe", default=None,
+                    help="training recipe (a name of pcreg.training.RECIPES or a .json of TrainingRecipe fields; "
+                         "default: the one named like --config)")
     tr.add_argument("--data", action="append", required=True, metavar="SPEC", help=data_help)
     tr.add_argument("--out", required=True, metavar="FOLDER", help="where to save the fitted Registrator")
-    tr.add_argument("--epochs", type=_non_negative_int, default=10, help="training epochs (default 10)")
-    tr.add_argument("--lr", type=_positive_float, default=1e-4, help="AdamW learning rate (default 1e-4)")
+    tr.add_argument("--epochs", type=_non_negative_int, default=None, help="training epochs (default: the recipe's)")
+    tr.add_argument("--lr", type=_positive_float, default=None, help="AdamW learning rate (default: the recipe's)")
     tr.add_argument("--voxel-size", type=_positive_float, default=None,
                     help="voxel size of the data (default: each pair's own, else the model's)")
     tr.add_argument("--max-points", type=_positive_int, default=None,
-                    help="override the config's max_points per cloud (small values train fast)")
+                    help="override the config's backbone.max_points per cloud (small values train fast)")
     tr.add_argument("--max-steps-per-epoch", type=_positive_int, default=None, help="cap on pairs per epoch")
-    tr.add_argument("--augmentation", choices=["3dmatch", "kitti", "geotransformer_3dmatch"], default=None,
-                    help="joint augmentation of the training pairs (default none)")
+    tr.add_argument("--augmentation", choices=["none", "3dmatch", "kitti", "geotransformer_3dmatch"], default=None,
+                    help="joint augmentation of the training pairs (default: the recipe's)")
     tr.add_argument("--checkpoint-dir", metavar="DIR", help="folder of the training checkpoint (for --resume)")
     tr.add_argument("--resume", action="store_true", help="continue the run in --checkpoint-dir")
     tr.add_argument("--max-time", type=_positive_float, default=None, metavar="SECONDS",

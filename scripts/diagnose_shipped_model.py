@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     if args.checkpoint is not None:
         model.load_state_dict(load_checkpoint(args.checkpoint)["model"])
     model.train()
-    loss = MTPCRLoss(model.config.loss)
+    loss = MTPCRLoss(reg._training_recipe().loss)
     cfg = loss.config
     weight = cfg.term_weights()
     train, _ = training_data(384, 384, 60.0)
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
             corr = out.coarse_correspondences
             pir = patch_inlier_ratio(out.source_nodes[corr[:, 1]].double().numpy(),
                                      out.target_nodes[corr[:, 0]].double().numpy(), pair.T_target_source,
-                                     radius=2 * model.config.keypoint_node_radius)
+                                     radius=2 * model.config.keypoints.node_radius)
             lab = candidate_labels(out.candidate_points, out.candidate_mask, out.anchor_points, T,
                                    cfg.positive_radius, cfg.negative_radius)
             rows = lab.row_mask

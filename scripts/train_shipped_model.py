@@ -51,6 +51,16 @@ TRAIN_SCANS = {
 SCAN_VOXEL = 1.0 / 80.0  # registration voxel of a diagonal-1 scan (as benchmarks/bench_classical.py)
 RECIPE = dict(epochs=23, lr=3e-4, weight_decay=1e-4, lr_step=2, lr_gamma=0.8, grad_clip=0.5, pretrain_epochs=1,
               checkpoint_every=100, random_state=0, max_steps_per_epoch=None)
+RUN_SETTINGS = ("checkpoint_every", "random_state")
+"""Entries of :data:`RECIPE` that are MTPCRRegistrator run settings; the others are TrainingRecipe fields."""
+
+
+def registrator_kwargs(recipe: dict) -> dict:
+    """MTPCRRegistrator keyword arguments of a recipe dict: the TrainingRecipe and the run settings."""
+    from pcreg.training import TrainingRecipe
+
+    fields = {k: v for k, v in recipe.items() if k not in RUN_SETTINGS}
+    return {"recipe": TrainingRecipe.preset("cpu-small", **fields), **{k: recipe[k] for k in RUN_SETTINGS}}
 #: Changes of the code's training behaviour during the run of the shipped weights (step: what changed).
 RUN_CHANGES = {5000: "the 'cpu-small' loss preset weights the pose term 0.01 instead of 1 (LossConfig.pose_weight: "
                      "its gradient drowned the matching terms' under clipping; see docs/guide/losses.md)"}
@@ -198,7 +208,7 @@ def main(argv=None) -> int:
     if args.threads:
         set_threads(args.threads)
     reg = MTPCRRegistrator("cpu-small", weights=args.warm_start, checkpoint_dir=args.run,
-                           max_time=args.hours * 3600, verbose=1, **recipe)
+                           max_time=args.hours * 3600, verbose=1, **registrator_kwargs(recipe))
     if args.export is not None:
         from pcreg.models import MTPCRConfig
 
@@ -209,7 +219,7 @@ def main(argv=None) -> int:
         if run_recipe["max_steps_per_epoch"] != recipe["max_steps_per_epoch"]:  # the log records args' data
             ap.error(f"the run drew {run_recipe['max_steps_per_epoch'] or 'all'} pairs per epoch, these arguments "
                      f"{recipe['max_steps_per_epoch'] or 'all'}: pass the run's --pool, --num-synthetic, --num-scan")
-        reg = MTPCRRegistrator(MTPCRConfig.preset("cpu-small").to_dict(), verbose=0, **run_recipe)
+        reg = MTPCRRegistrator(MTPCRConfig.preset("cpu-small"), verbose=0, **registrator_kwargs(run_recipe))
         model = reg._new_model()
         model.load_state_dict(ckpt["model"])
         reg.model_ = model.eval()

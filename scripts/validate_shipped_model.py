@@ -102,7 +102,7 @@ def main(argv=None) -> int:
     ap.add_argument("--vote", action="store_true",
                     help="also measure MT-PCR + ICP in a VotingRegistrator (8 views: about 8 times slower)")
     ap.add_argument("--pose-hypotheses", type=int, default=None,
-                    help="override MTPCRConfig.pose_hypotheses (0: CAST's single weighted SVD)")
+                    help="override inference.num_hypotheses (0: inference.pose='svd', CAST's single weighted SVD)")
     args = ap.parse_args(argv)
     if args.per_scan < 1 or args.synthetic < 1:
         ap.error("--per-scan and --synthetic must be >= 1")
@@ -126,7 +126,9 @@ def main(argv=None) -> int:
 
     reg = load(args.weights) if args.weights is not None else MTPCRRegistrator.from_pretrained("cpu-small", verbose=0)
     if args.pose_hypotheses is not None:
-        reg.model_.config = reg.model_.config.replace(pose_hypotheses=args.pose_hypotheses)
+        inference = dict(inference__pose="svd") if args.pose_hypotheses == 0 else \
+            dict(inference__pose="hypotheses", inference__num_hypotheses=args.pose_hypotheses)
+        reg.model_.config = reg.model_.config.replace(**inference)
     groups = validation_pairs(scans, args.per_scan, args.synthetic, args.bands, args.max_rotation)
     models = [(str(args.weights or "shipped cpu-small"), None)] if not args.checkpoint else \
         [(str(c), c) for c in args.checkpoint]

@@ -7,7 +7,7 @@ PKG = Path(__file__).resolve().parents[1] / "pcreg"
 
 COMPONENTS = ("serialization", "ops", "geometry", "solvers", "metrics", "nn", "losses", "features")
 FORBIDDEN_FOR_COMPONENTS = ("data", "registration", "training", "models", "cli", "demo", "viz", "io")
-CORE = ("exceptions", "validation", "_array", "_numba")
+CORE = ("exceptions", "validation", "config", "_array", "_numba")
 
 
 def _pcreg_imports(path: Path) -> set[str]:

@@ -11,10 +11,10 @@ PAGES = sorted(DOCS.glob("*.md")) + sorted((DOCS / "guide").glob("*.md")) + [REA
 PUBLIC_MODULES = ("serialization", "ops", "geometry", "solvers", "metrics", "data", "io", "validation", "exceptions",
                   "registration", "features", "viz", "cli", "nn.scan", "nn.mamba", "nn.attention", "nn.hybrid",
                   "nn.kpconv", "nn.backbone", "nn.flops", "nn.keypoints", "nn.matching", "nn.compatibility",
-                  "nn.coarse", "losses", "models", "models.mtpcr", "data.synthetic", "data.augment", "data.collate",
+                  "nn.coarse", "losses", "models", "models.mtpcr", "models.config", "models.upstream", "config", "data.synthetic", "data.augment", "data.collate",
                   "data.threedmatch", "data.kitti", "data.eth", "registration.evaluation", "registration.learned",
                   "registration.voting",
-                  "training")
+                  "training", "training.recipe")
 BLOCK = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
 
 

@@ -33,6 +33,11 @@ Three layouts are read (``layout="auto"`` picks the first one present, in this o
 
   A ``gt.log`` block ``i j n`` + 4x4 maps fragment ``j`` into fragment ``i``: target = ``i``, source = ``j``.
 
+Named pair lists (:data:`THREEDMATCH_PAIR_LISTS`, the ``pair_list`` option) select the test scenes a paper's
+code evaluates: ``"cast"`` keeps all 8 scenes of both benchmarks; ``"mtpcr"`` leaves ``7-scenes-redkitchen`` out
+of 3DMatch (3DLoMatch keeps all 8). pcreg does not ship the authors' list files: the selection applies to
+the files under ``root``.
+
 Clouds are loaded lazily in ``__getitem__``: ``.pth`` files through :func:`pcreg.data._unpickle.load_pth`
 (``torch.load(weights_only=True)``, never a plain unpickle), other formats through :func:`pcreg.io.read_points`.
 The metadata pickles are read by the restricted :func:`pcreg.data._unpickle.load_pickle`.
@@ -54,14 +59,18 @@ Examples:
     (2, 'raw', 'kitchen:0-2', (200, 3))
     >>> len(ThreeDMatchPairs(root, "3DMatch", non_consecutive=True))   # the RR protocol skips j - i == 1
     1
+    >>> len(ThreeDMatchPairs(root, "3DMatch", scenes=["kitchen"]))
+    2
 """
 
 from __future__ import annotations
 
 import os
 import re
+import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -69,10 +78,61 @@ from ..validation import check_bool, check_option, check_scalar
 from ._sequence import PairSequence, _seed_of
 from .pair import RegistrationPair
 
-__all__ = ["ThreeDMatchPairs", "THREEDMATCH_LAYOUTS"]
+__all__ = ["ThreeDMatchPairs", "THREEDMATCH_LAYOUTS", "ThreeDMatchPairList", "THREEDMATCH_PAIR_LISTS"]
 
 THREEDMATCH_LAYOUTS = ("geotransformer", "predator", "raw")
 """The on-disk layouts :class:`ThreeDMatchPairs` reads (``layout="auto"`` tries them in this order)."""
+
+_BENCHMARK_NAMES = ("3DMatch", "3DLoMatch")
+
+
+@dataclass(frozen=True)
+class ThreeDMatchPairList:
+    """A named selection of the 3DMatch / 3DLoMatch test scenes: the scenes one paper's code evaluates.
+
+    Attributes:
+        name: the key in :data:`THREEDMATCH_PAIR_LISTS`.
+        description: one line for reports.
+        excluded_scenes: benchmark name (``"3DMatch"``, ``"3DLoMatch"``) -> the scene names left out; a
+            benchmark not in the mapping keeps every scene.
+        num_pairs: benchmark name -> (all pairs, non-consecutive pairs) of the published benchmark under
+            this list. :class:`ThreeDMatchPairs` warns when the files under its root give another count.
+
+    Examples:
+        >>> mtpcr = THREEDMATCH_PAIR_LISTS["mtpcr"]
+        >>> mtpcr.keeps("3DMatch", "7-scenes-redkitchen"), mtpcr.keeps("3DLoMatch", "7-scenes-redkitchen")
+        (False, True)
+        >>> mtpcr.num_pairs["3DMatch"]
+        (1117, 830)
+    """
+
+    name: str
+    description: str = ""
+    excluded_scenes: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    num_pairs: Mapping[str, tuple[int, int]] = field(default_factory=dict)
+
+    def keeps(self, benchmark: str, scene: str) -> bool:
+        """Whether the list keeps ``scene`` of ``benchmark`` (``"3DMatch"`` or ``"3DLoMatch"``)."""
+        return scene not in self.excluded_scenes.get(benchmark, ())
+
+
+THREEDMATCH_PAIR_LISTS: dict[str, ThreeDMatchPairList] = {
+    "cast": ThreeDMatchPairList(
+        "cast", "CAST's benchmark list: the 8 test scenes of 3DMatch and of 3DLoMatch",
+        excluded_scenes={}, num_pairs={"3DMatch": (1623, 1279), "3DLoMatch": (1781, 1726)},
+    ),
+    "mtpcr": ThreeDMatchPairList(
+        "mtpcr", "MT-PCR's benchmark list: 3DMatch without 7-scenes-redkitchen (7 scenes), 3DLoMatch's 8 scenes",
+        excluded_scenes={"3DMatch": ("7-scenes-redkitchen",)},
+        num_pairs={"3DMatch": (1117, 830), "3DLoMatch": (1781, 1726)},
+    ),
+}
+"""The named pair lists of :class:`ThreeDMatchPairs` (``pair_list=``), keyed by name.
+
+``"cast"``: CAST's ``data/3dmatch_list/benchmark`` (3DMatch: 8 scenes, 1623 pairs, 1279 non-consecutive;
+3DLoMatch: 8 scenes, 1781 pairs, 1726 non-consecutive). ``"mtpcr"``: MT-PCR's, the same without
+``7-scenes-redkitchen`` on 3DMatch (7 scenes, 1117 pairs, 830 non-consecutive; 3DLoMatch as CAST).
+"""
 
 _FRAGMENT_TEMPLATES = (
     "fragments/{scene}/cloud_bin_{i}.ply",
@@ -202,12 +262,21 @@ class ThreeDMatchPairs(_BenchmarkPairs):
         max_points: keep at most this many points per cloud (a random subset), None for all.
         non_consecutive: drop the pairs of consecutive fragments (``source id - target id == 1``), as the
             registration-recall protocol does (3DMatch: 1279 of 1623 pairs; 3DLoMatch: 1726 of 1781).
+        pair_list: None (every scene in the files), or a name of :data:`THREEDMATCH_PAIR_LISTS`: ``"cast"``
+            (the 8 test scenes) or ``"mtpcr"`` (3DMatch without ``7-scenes-redkitchen``: 1117 pairs, 830
+            non-consecutive). Only for the ``3DMatch`` and ``3DLoMatch`` benchmarks.
+        scenes: None (every scene), or the scene names to keep (each must be in the files); combines with
+            ``pair_list`` (a scene must pass both).
         random_state: seed of the ``max_points`` subsets: None (fresh entropy fixed at construction), an
             int or a Generator. Pair ``k``'s subsets depend only on ``(random_state, k)``.
 
     Attributes:
         layout: the layout read.
-        scenes: the scene names, in order of first appearance.
+        scenes: the scene names of the selected pairs, in order of first appearance.
+        benchmark_name: ``"3DMatch"`` or ``"3DLoMatch"`` when ``benchmark`` names one of them (also as a
+            pickle such as ``3DMatch.pkl`` or ``3DLoMatch_info.pkl``), else None (``"train"``, ``"val"``, ...).
+        pair_list: the ``pair_list`` name, or None.
+        scene_selection: the ``scenes`` argument as a tuple, or None.
         seed: the integer seed of the subsets.
         metadata: list of dicts, one per pair: ``name, scene, target_id, source_id, target_file, source_file,
             T_target_source, overlap`` (and ``info``, the 6x6 ``gt.info`` matrix, in the raw layout when present).
@@ -220,8 +289,14 @@ class ThreeDMatchPairs(_BenchmarkPairs):
         FileNotFoundError: missing root, metadata or log files (the message shows the expected layout);
             on access, a missing fragment file.
         ValueError: unknown layout, malformed metadata, a pickle with globals other than plain data
-            (:class:`pcreg.exceptions.UnsafePickleError`), bad parameter values.
+            (:class:`pcreg.exceptions.UnsafePickleError`), bad parameter values, an unknown ``pair_list``,
+            ``pair_list`` on a benchmark other than 3DMatch / 3DLoMatch, a scene of ``scenes`` not in the
+            files, or a selection that leaves no pair.
         TypeError: wrong argument types.
+
+    Warns:
+        UserWarning: with ``pair_list`` (and no ``scenes``), when the files give another number of pairs
+            than the published benchmark under that list (an incomplete download, another benchmark).
 
     Examples:
         >>> import pickle, tempfile, pathlib
@@ -255,29 +330,58 @@ class ThreeDMatchPairs(_BenchmarkPairs):
         voxel_size: float | None = None,
         max_points: int | None = None,
         non_consecutive: bool = False,
+        pair_list: str | None = None,
+        scenes: Sequence[str] | None = None,
         random_state: Any = None,
     ) -> None:
         self.root = _check_root(root, "3DMatch", _LAYOUT_HELP)
         if not isinstance(benchmark, (str, os.PathLike)) or not str(benchmark):
             raise TypeError(f"benchmark must be a name such as '3DMatch' or '3DLoMatch' (or a path), got {benchmark!r}")
         self.benchmark = str(benchmark)
+        self.benchmark_name = _benchmark_name(self.benchmark)
         check_option(layout, "layout", ("auto",) + THREEDMATCH_LAYOUTS)
         self.non_consecutive = check_bool(non_consecutive, "non_consecutive")
+        self.pair_list = _check_pair_list(pair_list, self.benchmark, self.benchmark_name)
+        self.scene_selection = wanted = _check_scenes(scenes)
         self._init_sampling(voxel_size, max_points, random_state)
 
         self.layout = self._detect(layout)
         records = {"geotransformer": self._read_geotransformer, "predator": self._read_predator,
                    "raw": self._read_raw}[self.layout]()
+        present = tuple(dict.fromkeys(r["scene"] for r in records))
+        if wanted is not None:
+            missing = [s for s in wanted if s not in present]
+            if missing:
+                raise ValueError(f"scenes {missing} are not in {self.benchmark!r} under {str(self.root)!r}; "
+                                 f"its scenes are {list(present)}")
+            records = [r for r in records if r["scene"] in wanted]
+        if self.pair_list is not None:
+            chosen = THREEDMATCH_PAIR_LISTS[self.pair_list]
+            records = [r for r in records if chosen.keeps(self.benchmark_name, r["scene"])]
         if non_consecutive:
             records = [r for r in records
                        if r["target_id"] is None or r["source_id"] is None or r["source_id"] - r["target_id"] != 1]
+        if not records and (wanted is not None or self.pair_list is not None):
+            raise ValueError(f"the selection (scenes={None if wanted is None else list(wanted)}, "
+                             f"pair_list={self.pair_list!r}, non_consecutive={self.non_consecutive}) leaves no pair "
+                             f"of {self.benchmark!r} under {str(self.root)!r}; its scenes are {list(present)}")
+        if self.pair_list is not None and wanted is None:
+            expected = THREEDMATCH_PAIR_LISTS[self.pair_list].num_pairs.get(self.benchmark_name)
+            if expected is not None and len(records) != expected[int(self.non_consecutive)]:
+                warnings.warn(
+                    f"pair_list={self.pair_list!r} has {expected[int(self.non_consecutive)]} "
+                    f"{'non-consecutive ' if self.non_consecutive else ''}pairs on {self.benchmark_name}, but "
+                    f"{str(self.root)!r} gives {len(records)}: the results are not comparable with the paper's",
+                    UserWarning, stacklevel=2,
+                )
         self._records = records
         self.scenes = tuple(dict.fromkeys(r["scene"] for r in records))
 
     def __repr__(self) -> str:
+        selection = "" if self.pair_list is None else f", pair_list={self.pair_list!r}"
         return (f"ThreeDMatchPairs(root={str(self.root)!r}, benchmark={self.benchmark!r}, layout={self.layout!r}, "
                 f"{len(self)} pairs, {len(self.scenes)} scene(s), voxel_size={self.voxel_size}, "
-                f"max_points={self.max_points}, non_consecutive={self.non_consecutive})")
+                f"max_points={self.max_points}, non_consecutive={self.non_consecutive}{selection})")
 
     # ---------------------------------------------------------------------------------------------------
     # layouts
@@ -411,6 +515,45 @@ class ThreeDMatchPairs(_BenchmarkPairs):
         raise FileNotFoundError(
             f"no fragments of scene {scene!r} under {str(self.root)!r} (pair {ij}); looked for:\n{tried}"
         )
+
+
+def _benchmark_name(benchmark: str) -> str | None:
+    """``"3DMatch"`` / ``"3DLoMatch"`` for those benchmarks (also named by a pickle path), else None."""
+    stem = Path(benchmark).name
+    for suffix in (".pkl", "_info"):
+        if stem.lower().endswith(suffix.lower()):
+            stem = stem[: -len(suffix)]
+    return next((b for b in _BENCHMARK_NAMES if stem.lower() == b.lower()), None)
+
+
+def _check_pair_list(pair_list: Any, benchmark: str, name: str | None) -> str | None:
+    if pair_list is None:
+        return None
+    if not isinstance(pair_list, str):
+        raise TypeError(f"pair_list must be None or a name of THREEDMATCH_PAIR_LISTS "
+                        f"({', '.join(map(repr, THREEDMATCH_PAIR_LISTS))}), got {type(pair_list).__name__}")
+    check_option(pair_list, "pair_list", tuple(THREEDMATCH_PAIR_LISTS))
+    if name is None:
+        raise ValueError(f"pair_list={pair_list!r} selects test scenes of the 3DMatch or 3DLoMatch benchmark; "
+                         f"benchmark {benchmark!r} is neither: leave pair_list=None (or use scenes=)")
+    return pair_list
+
+
+def _check_scenes(scenes: Any) -> tuple[str, ...] | None:
+    if scenes is None:
+        return None
+    if isinstance(scenes, str):
+        raise TypeError(f"scenes must be a list of scene names, got the str {scenes!r}: write scenes=[{scenes!r}]")
+    try:
+        names = tuple(scenes)
+    except TypeError:
+        raise TypeError(f"scenes must be None or a list of scene names, got {type(scenes).__name__}") from None
+    bad = [s for s in names if not isinstance(s, str)]
+    if bad:
+        raise TypeError(f"scenes must hold scene names (str), got {bad[0]!r}")
+    if not names:
+        raise ValueError("scenes is empty; pass None for every scene, or at least one scene name")
+    return names
 
 
 def _frag_id(path: str) -> int | None:

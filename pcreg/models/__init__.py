@@ -1,12 +1,30 @@
-"""Assembled networks.
+"""Assembled networks and their configuration trees.
 
-- :mod:`pcreg.models.mtpcr`: MT-PCR (:class:`~pcreg.models.mtpcr.MTPCR`), its configuration
-  (:class:`~pcreg.models.mtpcr.MTPCRConfig`, presets ``"3dmatch"``, ``"kitti"``, ``"cpu-small"``), its
-  prepared inputs and its output.
+- :mod:`pcreg.models.mtpcr`: MT-PCR (:class:`~pcreg.models.mtpcr.MTPCR`), its prepared inputs and its output.
+- :mod:`pcreg.models.config`: the configuration tree (:class:`~pcreg.models.config.MTPCRConfig` with the
+  sections :class:`~pcreg.nn.backbone.BackboneConfig`, :class:`~pcreg.models.config.CoarseConfig`,
+  :class:`~pcreg.models.config.KeypointConfig`, :class:`~pcreg.models.config.FineConfig`,
+  :class:`~pcreg.models.config.InferenceConfig`) and its presets (:data:`~pcreg.models.config.PRESETS`).
 
 Importing this package imports torch.
 """
 
-from .mtpcr import CONFIG_PRESETS, MTPCR, MTPCRConfig, MTPCRInputs, MTPCROutput
+from ..nn.backbone import BackboneConfig
+from .config import (
+    KEYPOINT_NODE_RADIUS_3DMATCH,
+    KEYPOINT_NODE_RADIUS_KITTI,
+    PRESETS,
+    CoarseConfig,
+    FineConfig,
+    InferenceConfig,
+    KeypointConfig,
+    MTPCRConfig,
+)
+from .mtpcr import MTPCR, MTPCRInputs, MTPCROutput
 
-__all__ = ["MTPCR", "MTPCRConfig", "MTPCRInputs", "MTPCROutput", "CONFIG_PRESETS"]
+CONFIG_PRESETS = PRESETS
+"""The same dict as :data:`PRESETS` (its former name)."""
+
+__all__ = ["MTPCR", "MTPCRConfig", "MTPCRInputs", "MTPCROutput", "PRESETS", "CONFIG_PRESETS", "BackboneConfig",
+           "CoarseConfig", "KeypointConfig", "FineConfig", "InferenceConfig", "KEYPOINT_NODE_RADIUS_3DMATCH",
+           "KEYPOINT_NODE_RADIUS_KITTI"]

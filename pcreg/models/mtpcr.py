@@ -25,285 +25,32 @@ Inference needs no ground truth. Training labels are built outside ``forward`` f
 teacher forcing (:meth:`MTPCR.teacher_mask`).
 
 CAST compares two thresholds with **squared** distances; here they are plain distances, converted by the
-named constants :data:`KEYPOINT_NODE_RADIUS_3DMATCH` and :data:`KEYPOINT_NODE_RADIUS_KITTI`. The coarse
+named constants :data:`~pcreg.models.config.KEYPOINT_NODE_RADIUS_3DMATCH` and
+:data:`~pcreg.models.config.KEYPOINT_NODE_RADIUS_KITTI`. The coarse
 compatibility scale ``sigma_c`` stays in squared units, as in CAST (it scales a difference of squared
 distances, not a threshold).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from ..exceptions import DegenerateInputError
-from ..nn.backbone import PRESETS as BACKBONE_PRESETS
-from ..nn.backbone import BackbonePreset, KPConvFPN, Pyramid, UnaryBlock, build_pyramid
+from ..nn.backbone import KPConvFPN, Pyramid, UnaryBlock, build_pyramid
 from ..nn.coarse import SpotGuidedCoarseMatching, squared_distances
 from ..nn.compatibility import CompatibilityGraphFilter
-from ..nn.hybrid import BLOCKS, CROSS_ATTENTIONS
 from ..nn.keypoints import KeypointDetector
 from ..nn.matching import FineMatching, KeypointMatching, dual_softmax, mutual_nearest
-from ..validation import check_bool, check_points, check_random_state
+from ..validation import check_points, check_random_state
+from .config import MTPCRConfig
 
-__all__ = [
-    "MTPCR",
-    "MTPCRConfig",
-    "MTPCRInputs",
-    "MTPCROutput",
-    "CONFIG_PRESETS",
-    "KEYPOINT_NODE_RADIUS_3DMATCH",
-    "KEYPOINT_NODE_RADIUS_KITTI",
-]
-
-KEYPOINT_NODE_RADIUS_3DMATCH = math.sqrt(0.1)
-"""CAST's 3DMatch ``keypoint_node_threshold`` of 0.1 m², compared there with squared distances: 0.316 m."""
-
-KEYPOINT_NODE_RADIUS_KITTI = math.sqrt(1.8)
-"""CAST's KITTI ``keypoint_node_threshold`` of 1.8 m², compared there with squared distances: 1.342 m."""
-
-
-@dataclass(frozen=True)
-class MTPCRConfig:
-    """Every hyperparameter of :class:`MTPCR` (presets in :data:`CONFIG_PRESETS`; see :meth:`preset`).
-
-    Lengths are in the data's unit (metres for the presets); ``sigma_c`` is in squared units.
-
-    Attributes:
-        backbone: the KPConv-FPN and pyramid settings (its ``voxel_size`` is the input voxelization).
-        max_points: at most this many points per cloud after voxelization (a seeded random subset; None: all).
-        hidden_dim: width of the coarse matching module (CAST: 128).
-        num_heads: attention heads.
-        num_blocks: coarse matching blocks.
-        block: superpoint self stage: ``"hybrid"`` (MT-PCR), ``"mamba"``, ``"transformer"``, ``"geometric"`` (CAST).
-        cross_attention: ``"full"`` or ``"linear"`` superpoint cross-attention.
-        orders: serialization order per block (MT-PCR: ``("z", "z", "z")``; any of
-            :data:`pcreg.serialization.ORDERS`, mixed lists allowed).
-        serialization_grid: serialization cell (MT-PCR: 0.02 m); None fits each cloud into ``2**depth`` cells.
-        depth: Z-order depth of the serialization.
-        order_indicator: PointMamba's per-order affine (off in MT-PCR).
-        sigma_c: coarse compatibility scale, squared units (0.15 m² / 1.8 m²).
-        num_seeds: seeds of the consistency-aware attention (48).
-        seed_threshold: compatibility fraction of the seed criterion (0.3).
-        seed_criterion: ``"above"`` (seeds among nodes with compatibility >= 0.3 of the maximum, the stated
-            intent) or ``"below"`` (CAST's code).
-        spot_neighbors: candidate neighbours of the spot selection (12).
-        spots: confident neighbours per node (4).
-        spot_k: nodes per spot (12).
-        sigma_d: geometric embedding distance scale (``block="geometric"``).
-        sigma_a: geometric embedding angle scale, degrees.
-        angle_k: geometric embedding angle neighbours.
-        group_norm: GroupNorm groups of the coarse module and the heads.
-        use_overlap_head: predict node overlap and multiply it into the coarse scores (3DMatch).
-        coarse_dim: width of the output projection before the coarse dual softmax (256).
-        detector_k: dense points grouped per keypoint (32).
-        keypoint_embed_dim: detector embedding width (64).
-        descriptor_dim: keypoint descriptor width (64).
-        keypoint_node_radius: a target keypoint is kept if a matched node lies within this distance.
-        patch_k: source keypoint candidates per kept target keypoint (16 / 24).
-        filter_sigma: distance scale of the compatibility-graph outlier filter (0.1 m / 1.0 m).
-        filter_layers: layers of the outlier filter (3).
-        local_matching_radius: radius of the fine stage (0.15 m / 0.75 m); also the inlier bound of the pose
-            hypotheses.
-        pose_hypotheses: at inference, the initial pose is chosen among this many candidates from
-            :func:`pcreg.solvers.local_hypotheses` (local solves over ``hypothesis_neighbors`` keypoint
-            correspondences, plus the global one) by the overlap of the dense points under each; 0 keeps
-            CAST's single weighted SVD, which training always uses.
-        hypothesis_neighbors: keypoint correspondences per local hypothesis (16).
-        fine_descriptor_dim: width of the dense descriptors (32).
-        fine_k: target neighbours of each dense source point (6).
-        pretrain_feat_epochs: teacher-forced first epochs without pose loss (1 / 10).
-        overlap_threshold: node overlap above which a coarse pair is allowed while teacher forcing (0.1 / 0.2).
-        loss: name of the :data:`pcreg.losses.LOSS_PRESETS` entry that goes with this model.
-        dropout: dropout of the attention layers.
-        backend: selective-scan backend (``"auto"``, ``"numba"``, ``"reference"``, ``"cuda"``).
-
-    Examples:
-        >>> cfg = MTPCRConfig.preset("cpu-small")
-        >>> cfg.block, cfg.orders, cfg.order_indicator
-        ('hybrid', ('z', 'z', 'z'), False)
-        >>> cfg.replace(block="transformer").block
-        'transformer'
-    """
-
-    backbone: BackbonePreset
-    max_points: int | None = 30000
-    hidden_dim: int = 128
-    num_heads: int = 4
-    num_blocks: int = 3
-    block: str = "hybrid"
-    cross_attention: str = "full"
-    orders: tuple[str, ...] = ("z", "z", "z")
-    serialization_grid: float | None = 0.02
-    depth: int = 16
-    order_indicator: bool = False
-    sigma_c: float = 0.15
-    num_seeds: int = 48
-    seed_threshold: float = 0.3
-    seed_criterion: str = "above"
-    spot_neighbors: int = 12
-    spots: int = 4
-    spot_k: int = 12
-    sigma_d: float = 0.2
-    sigma_a: float = 15.0
-    angle_k: int = 3
-    group_norm: int = 32
-    use_overlap_head: bool = True
-    coarse_dim: int = 256
-    detector_k: int = 32
-    keypoint_embed_dim: int = 64
-    descriptor_dim: int = 64
-    keypoint_node_radius: float = KEYPOINT_NODE_RADIUS_3DMATCH
-    patch_k: int = 16
-    filter_sigma: float = 0.1
-    filter_layers: int = 3
-    local_matching_radius: float = 0.15
-    pose_hypotheses: int = 24
-    hypothesis_neighbors: int = 16
-    fine_descriptor_dim: int = 32
-    fine_k: int = 6
-    pretrain_feat_epochs: int = 1
-    overlap_threshold: float = 0.1
-    loss: str = "3dmatch"
-    dropout: float = 0.0
-    backend: str = "auto"
-
-    def __post_init__(self) -> None:
-        if isinstance(self.orders, str):
-            object.__setattr__(self, "orders", (self.orders,))
-        else:
-            object.__setattr__(self, "orders", tuple(self.orders))
-        if isinstance(self.backbone, dict):
-            backbone = dict(self.backbone)
-            backbone["neighbor_limits"] = tuple(backbone["neighbor_limits"])
-            object.__setattr__(self, "backbone", BackbonePreset(**backbone))
-        elif isinstance(self.backbone, str):
-            object.__setattr__(self, "backbone", _backbone_preset(self.backbone))
-        self.validate()
-
-    def validate(self) -> None:
-        """Raise ValueError naming the first inconsistent field."""
-        if not isinstance(self.backbone, BackbonePreset):
-            raise TypeError(f"backbone must be a BackbonePreset or a preset name, got {type(self.backbone).__name__}")
-        if self.backbone.num_stages < 4:
-            raise ValueError(f"backbone.num_stages must be >= 4 (dense level 1, nodes level 2, superpoints "
-                             f"above), got {self.backbone.num_stages}")
-        if self.block not in BLOCKS:
-            raise ValueError(f"block must be one of {BLOCKS}, got {self.block!r}")
-        if self.cross_attention not in CROSS_ATTENTIONS:
-            raise ValueError(f"cross_attention must be one of {CROSS_ATTENTIONS}, got {self.cross_attention!r}")
-        from ..serialization import ORDERS
-
-        bad = [o for o in self.orders if o not in ORDERS]
-        if not self.orders or bad:
-            raise ValueError(f"orders must be a non-empty list of {sorted(ORDERS)}, got {list(self.orders)}")
-        for name in ("order_indicator", "use_overlap_head"):
-            object.__setattr__(self, name, check_bool(getattr(self, name), name))
-        if self.seed_criterion not in ("above", "below"):
-            raise ValueError(f"seed_criterion must be 'above' or 'below', got {self.seed_criterion!r}")
-        positive = ("hidden_dim", "num_heads", "num_blocks", "depth", "num_seeds", "spot_neighbors", "spot_k",
-                    "angle_k", "group_norm", "coarse_dim", "detector_k", "keypoint_embed_dim", "descriptor_dim",
-                    "patch_k", "filter_layers", "fine_descriptor_dim", "fine_k")
-        for name, low in (*((n, 1) for n in positive), ("pose_hypotheses", 0), ("hypothesis_neighbors", 3)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                what = "a positive int" if low == 1 else f"an int >= {low}"
-                raise ValueError(f"{name} must be {what}, got {v!r}")
-        for name in ("sigma_c", "sigma_d", "sigma_a", "keypoint_node_radius", "filter_sigma",
-                     "local_matching_radius"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or not math.isfinite(v):
-                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        if self.max_points is not None and (not isinstance(self.max_points, int) or self.max_points < 16):
-            raise ValueError(f"max_points must be None or an int >= 16, got {self.max_points!r}")
-        if self.hidden_dim % self.num_heads:
-            raise ValueError(f"num_heads ({self.num_heads}) must divide hidden_dim ({self.hidden_dim})")
-        if self.hidden_dim % self.group_norm:
-            raise ValueError(f"group_norm ({self.group_norm}) must divide hidden_dim ({self.hidden_dim})")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout!r}")
-
-    @property
-    def voxel_size(self) -> float:
-        """Input voxel size (the backbone's level-0 voxel)."""
-        return self.backbone.voxel_size
-
-    @classmethod
-    def preset(cls, name: str, **overrides: Any) -> MTPCRConfig:
-        """The configuration named ``name`` (``"3dmatch"``, ``"kitti"``, ``"cpu-small"``) with ``overrides``.
-
-        Examples:
-            >>> MTPCRConfig.preset("kitti").backbone.voxel_size
-            0.3
-        """
-        if name not in CONFIG_PRESETS:
-            raise ValueError(f"unknown MT-PCR preset {name!r}; choose one of {sorted(CONFIG_PRESETS)}")
-        return CONFIG_PRESETS[name].replace(**overrides)
-
-    def replace(self, **changes: Any) -> MTPCRConfig:
-        """A copy with some fields changed (validated)."""
-        unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
-        if unknown:
-            raise ValueError(f"unknown MTPCRConfig field(s) {unknown}")
-        return dataclasses.replace(self, **changes)
-
-    #: fields that change only inference (eval mode), never a training step: a run may resume across them
-    INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = ("pose_hypotheses", "hypothesis_neighbors")
-
-    def training_fields(self) -> dict[str, Any]:
-        """:meth:`to_dict` without :attr:`INFERENCE_FIELDS`: what must match for a training run to resume."""
-        d = self.to_dict()
-        for name in self.INFERENCE_FIELDS:
-            d.pop(name)
-        return d
-
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready dict (:meth:`from_dict` inverts it)."""
-        d = dataclasses.asdict(self)
-        d["orders"] = list(self.orders)
-        d["backbone"]["neighbor_limits"] = list(self.backbone.neighbor_limits)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> MTPCRConfig:
-        """Rebuild a configuration from :meth:`to_dict` output; unknown keys are an error."""
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown MTPCRConfig field(s) {unknown}")
-        return cls(**d)
-
-
-def _backbone_preset(name: str) -> BackbonePreset:
-    if name not in BACKBONE_PRESETS:
-        raise ValueError(f"unknown backbone preset {name!r}; choose one of {sorted(BACKBONE_PRESETS)}")
-    return BACKBONE_PRESETS[name]
-
-
-CONFIG_PRESETS: dict[str, MTPCRConfig] = {
-    # CAST config/3dmatch.json with MT-PCR's Mamba blocks
-    "3dmatch": MTPCRConfig(BACKBONE_PRESETS["3dmatch"]),
-    # CAST config/kitti.json with MT-PCR's Mamba blocks
-    "kitti": MTPCRConfig(
-        BACKBONE_PRESETS["kitti"], sigma_c=1.8, sigma_d=4.8, use_overlap_head=False,
-        keypoint_node_radius=KEYPOINT_NODE_RADIUS_KITTI, patch_k=24, filter_sigma=1.0, local_matching_radius=0.75,
-        pretrain_feat_epochs=10, overlap_threshold=0.2, loss="kitti",
-    ),
-    # a small network for 2 CPU cores, on KITTI's geometry (0.3 voxels); rescale inputs to use it elsewhere
-    "cpu-small": MTPCRConfig(
-        BACKBONE_PRESETS["cpu-small"], max_points=4000, hidden_dim=64, group_norm=8, coarse_dim=64, sigma_c=1.8,
-        sigma_d=4.8, use_overlap_head=True, detector_k=16, keypoint_embed_dim=32, descriptor_dim=32,
-        keypoint_node_radius=KEYPOINT_NODE_RADIUS_KITTI, patch_k=16, filter_sigma=1.0, filter_layers=2,
-        local_matching_radius=0.75, fine_descriptor_dim=16, pretrain_feat_epochs=1, overlap_threshold=0.2,
-        loss="cpu-small",
-    ),
-}
-"""MT-PCR configurations by name: CAST's 3DMatch and KITTI settings, and ``"cpu-small"`` for CPU training."""
-
+__all__ = ["MTPCR", "MTPCRInputs", "MTPCROutput"]
 
 # ---------------------------------------------------------------------------------------------------------
 # inputs and outputs
@@ -420,16 +167,27 @@ def _apply(T: Tensor, pts: Tensor) -> Tensor:
     return pts @ T[:3, :3].T + T[:3, 3]
 
 
-def _weighted_svd(source: Tensor, target: Tensor, weights: Tensor) -> Tensor | None:
-    """Differentiable Kabsch with clamped, normalised weights; None when it cannot be solved."""
+def _direct_squared_distances(x: Tensor, y: Tensor) -> Tensor:
+    """Pairwise squared distances (N, M) from the coordinate differences (as pytorch3d's ``knn_points``)."""
+    return ((x[:, None, :] - y[None, :, :]) ** 2).sum(-1)
+
+
+def _weighted_svd(source: Tensor, target: Tensor, weights: Tensor, eps: float = 0.0,
+                  orthogonalize: bool = False) -> Tensor | None:
+    """Differentiable Kabsch with clamped weights (see :func:`pcreg.solvers.kabsch` for ``eps``/``orthogonalize``).
+
+    ``eps`` 0: the weights are normalised exactly; otherwise divided by ``sum + eps`` (the authors' form).
+    None when it cannot be solved (fewer than 3 positive weights, degenerate geometry).
+    """
     from ..solvers import kabsch
 
     w = weights.clamp_min(0.0)
     if int((w.detach() > 0).sum()) < 3:
         return None
-    w = w / w.sum().clamp_min(1e-12)
+    if eps == 0:
+        w = w / w.sum().clamp_min(1e-12)
     try:
-        return kabsch(source, target, w)
+        return kabsch(source, target, w, weight_eps=eps, orthogonalize=orthogonalize)
     except (DegenerateInputError, ValueError):
         return None
 
@@ -465,37 +223,55 @@ class MTPCR(nn.Module):
         if not isinstance(config, MTPCRConfig):
             raise TypeError(f"config must be an MTPCRConfig or a preset name, got {type(config).__name__}")
         self.config = cfg = config
-        bb = cfg.backbone
+        bb, co, kp, fi = cfg.backbone, cfg.coarse, cfg.keypoints, cfg.fine
         self.backbone = KPConvFPN(**bb.model_kwargs())
         widths = self.backbone.widths
         dense_dim, node_dim, superpoint_dim = bb.output_dim, widths[2], widths[-1]
-        self.coarse = SpotGuidedCoarseMatching(
-            superpoint_dim, node_dim, d_model=cfg.hidden_dim, num_heads=cfg.num_heads, num_blocks=cfg.num_blocks,
-            block=cfg.block, cross_attention=cfg.cross_attention, orders=cfg.orders,
-            grid_size=cfg.serialization_grid, depth=cfg.depth, order_indicator=cfg.order_indicator,
-            sigma_c=cfg.sigma_c, num_seeds=cfg.num_seeds, seed_threshold=cfg.seed_threshold,
-            seed_criterion=cfg.seed_criterion, k=cfg.spot_neighbors, spots=cfg.spots, spot_k=cfg.spot_k,
-            sigma_d=cfg.sigma_d, sigma_a=cfg.sigma_a, angle_k=cfg.angle_k, group_norm=cfg.group_norm,
-            dropout=cfg.dropout, backend=cfg.backend,
-        )
-        if cfg.use_overlap_head:
+        self.coarse = SpotGuidedCoarseMatching(superpoint_dim, node_dim, **co.module_kwargs())
+        if co.use_overlap_head:
             self.overlap_head = nn.ModuleList([
-                UnaryBlock(cfg.hidden_dim + cfg.num_blocks, cfg.hidden_dim, cfg.group_norm),
-                UnaryBlock(cfg.hidden_dim, cfg.hidden_dim, cfg.group_norm),
-                nn.Linear(cfg.hidden_dim, 1),
+                UnaryBlock(co.d_model + co.num_blocks, co.d_model, co.group_norm, bias=co.overlap_head_bias),
+                UnaryBlock(co.d_model, co.d_model, co.group_norm, bias=co.overlap_head_bias),
+                nn.Linear(co.d_model, 1),
             ])
         else:
             self.overlap_head = None
-        self.coarse_proj = nn.Linear(cfg.hidden_dim, cfg.coarse_dim)
-        gn = math.gcd(cfg.group_norm, cfg.keypoint_embed_dim, cfg.descriptor_dim)
-        self.detector = KeypointDetector(dense_dim, embed_dim=cfg.keypoint_embed_dim,
-                                         descriptor_dim=cfg.descriptor_dim, group_norm=gn)
-        self.keypoint_matching = KeypointMatching(cfg.descriptor_dim, feature_dim=cfg.descriptor_dim, group_norm=gn)
-        self.inlier_filter = CompatibilityGraphFilter(cfg.descriptor_dim, cfg.descriptor_dim,
-                                                      num_layers=cfg.filter_layers, sigma=cfg.filter_sigma,
-                                                      group_norm=gn)
-        self.fine_matching = FineMatching(dense_dim, cfg.fine_descriptor_dim, k=cfg.fine_k,
-                                          radius=cfg.local_matching_radius)
+        self.coarse_proj = nn.Linear(co.d_model, co.coarse_dim)
+        gn = math.gcd(co.group_norm, kp.embed_dim, kp.descriptor_dim)
+        self.detector = KeypointDetector(dense_dim, embed_dim=kp.embed_dim, descriptor_dim=kp.descriptor_dim,
+                                         group_norm=gn, sigma_bias=kp.sigma_bias)
+        self.keypoint_matching = KeypointMatching(kp.descriptor_dim, top_k=kp.top_k, top_k_scope=kp.top_k_scope,
+                                                  feature_dim=kp.descriptor_dim, group_norm=gn,
+                                                  learnable=kp.learnable, feature_bias=kp.feature_bias)
+        self.inlier_filter = CompatibilityGraphFilter(kp.descriptor_dim, kp.descriptor_dim, num_layers=kp.filter_layers,
+                                                      sigma=kp.filter_sigma, group_norm=gn, unary_bias=kp.filter_bias,
+                                                      detach_points=kp.detach_filter_inputs,
+                                                      sigma_as_parameter=kp.filter_sigma_parameter)
+        self.fine_matching = FineMatching(dense_dim, fi.descriptor_dim, k=fi.k, radius=fi.local_matching_radius,
+                                          prior_radius_sq=fi.prior_radius_sq)
+
+    @classmethod
+    def from_upstream(cls, path: Any, preset: str = "3dmatch", *, device: Any = "cpu") -> MTPCR:
+        """The network of an authors' checkpoint (MT-PCR or CAST ``.pth`` / ``.pth.tar``), in eval mode.
+
+        The file is read with ``torch.load(weights_only=True)`` (nothing is unpickled); every tensor of its
+        ``model`` entry is mapped or is one of :data:`pcreg.models.upstream.UNUSED_BY_DESIGN`, and the model
+        is loaded strictly (see :func:`pcreg.models.upstream.load_upstream`).
+
+        Args:
+            path: the checkpoint file.
+            preset: ``"3dmatch"``, ``"kitti"`` (MT-PCR) or ``"cast-3dmatch"``, ``"cast-kitti"`` (CAST), or an
+                upstream-exact :class:`MTPCRConfig`.
+            device: where the network goes.
+
+        Raises:
+            FileNotFoundError: no such file.
+            ValueError: an unreadable or truncated file, one that needs unpickling, another network's file,
+                a preset that does not fit it (each message names the file and the keys).
+        """
+        from .upstream import load_upstream
+
+        return load_upstream(path, preset, device=device)
 
     # -- inputs ----------------------------------------------------------------------------------------------
 
@@ -519,10 +295,11 @@ class MTPCR(nn.Module):
         for name, pts in (("target", target), ("source", source)):
             p = check_points(pts.detach().cpu().numpy() if isinstance(pts, Tensor) else pts, name, min_points=16)
             p = np.asarray(p, dtype=np.float64)
-            sub_points, first = downsample(p, cfg.voxel_size)
+            sub_points, first = downsample(p, cfg.backbone.level0_voxel_size)
             keep = np.arange(len(sub_points))
-            if cfg.max_points is not None and len(keep) > cfg.max_points:
-                keep = np.sort(rng.choice(len(keep), cfg.max_points, replace=False))
+            limit = cfg.backbone.max_points
+            if limit is not None and len(keep) > limit:
+                keep = np.sort(rng.choice(len(keep), limit, replace=False))
             clouds.append(sub_points[keep])
             indices.append(first[keep])
         lens = [len(c) for c in clouds]
@@ -535,7 +312,7 @@ class MTPCR(nn.Module):
                     f"a cloud has {int(ln.min())} points at pyramid level {lvl}; the clouds are too small for "
                     f"voxel_size={cfg.voxel_size} (rescale the input or use a smaller voxel)"
                 )
-        idx = knn(nodes, dense, cfg.detector_k, query_lengths=nodes_len, support_lengths=dense_len).indices
+        idx = knn(nodes, dense, cfg.keypoints.detector_k, query_lengths=nodes_len, support_lengths=dense_len).indices
         nt1, n1 = int(dense_len[0]), dense.shape[0]
         ntn = int(nodes_len[0])
         t_idx = idx[:ntn].clone()
@@ -548,8 +325,15 @@ class MTPCR(nn.Module):
         return next(self.parameters()).device
 
     @torch.no_grad()
-    def teacher_mask(self, inputs: MTPCRInputs, T_target_source: Any) -> Tensor:
-        """Coarse pairs allowed while teacher forcing: node overlap above ``overlap_threshold`` (CAST).
+    def teacher_mask(self, inputs: MTPCRInputs, T_target_source: Any, *, sigma_r: float,
+                     threshold: float) -> Tensor:
+        """Coarse pairs allowed while teacher forcing: node overlap above ``threshold`` (CAST).
+
+        Args:
+            inputs: the prepared pair.
+            T_target_source: (4, 4) ground-truth pose.
+            sigma_r: node-overlap kernel scale (:attr:`pcreg.losses.LossConfig.sigma_r`).
+            threshold: overlap above which a pair is allowed (:attr:`pcreg.training.TrainingRecipe.overlap_threshold`).
 
         Shape:
             -> (N, M) bool
@@ -558,9 +342,8 @@ class MTPCR(nn.Module):
 
         T = torch.as_tensor(np.asarray(T_target_source, dtype=np.float64) if not isinstance(T_target_source, Tensor)
                             else T_target_source, device=inputs.target_nodes.device)
-        sigma = _loss_config(self.config.loss).sigma_r
         return node_overlap(inputs.target_nodes.double(), inputs.source_nodes.double(), T.double(),
-                            sigma) > self.config.overlap_threshold
+                            sigma_r) > threshold
 
     # -- forward ---------------------------------------------------------------------------------------------
 
@@ -608,26 +391,39 @@ class MTPCR(nn.Module):
         matches = self.keypoint_matching(desc_t[kidx], sig_t[kidx], cand_pts, desc_s[cand_idx], sig_s[cand_idx],
                                          cand_mask)
         virtual = matches.virtual_points
+        kp, fi, inf = cfg.keypoints, cfg.fine, cfg.inference
         inlier_logits = self.inlier_filter(matches.features, anchors, virtual)
         inlier_w = torch.sigmoid(inlier_logits)
         eye = torch.eye(4, dtype=dtype, device=t_nd.device)
         converged = True
-        T0 = _weighted_svd(virtual, anchors, inlier_w) if len(kidx) >= 3 else None
+        if not self.training and inf.pose == "ransac" and len(kidx) >= 3:
+            T_r = self._coarse_ransac(corr, scores.detach(), t_nd.detach(), s_nd.detach())
+            if T_r is not None:
+                with torch.no_grad():
+                    keep = (anchors - _apply(T_r, virtual)).norm(dim=1) < inf.ransac_filter
+                inlier_w = inlier_w * keep.to(inlier_w.dtype)
+        svd = dict(eps=fi.svd_eps, orthogonalize=fi.orthogonalize and not self.training)
+        T0 = _weighted_svd(virtual, anchors, inlier_w, **svd) if len(kidx) >= 3 else None
         if T0 is None:
             converged, T0 = False, eye
-        elif not self.training and cfg.pose_hypotheses > 0:
+        elif not self.training and inf.pose == "hypotheses":
             chosen = self._verified_hypothesis(virtual.detach(), anchors.detach(), inlier_w.detach(),
                                                s_de.detach(), t_de.detach())
             T0 = T0 if chosen is None else chosen.to(dtype)
 
         # fine registration
         with torch.no_grad():
-            near = (anchors - _apply(T0, virtual)).norm(dim=1) < cfg.local_matching_radius
+            near = (anchors - _apply(T0, virtual)).norm(dim=1) < fi.local_matching_radius
         moved = _apply(T0, s_de)
         nbr = self._fine_neighbors(moved.detach(), t_de)
         dense_tgt, dense_w = self.fine_matching(moved, fs_de, t_de, ft_de, nbr)
-        T = _weighted_svd(torch.cat([virtual[near], s_de]), torch.cat([anchors[near], dense_tgt]),
-                          torch.cat([inlier_w[near], dense_w]))
+        weights = torch.cat([inlier_w[near], dense_w])
+        targets = torch.cat([anchors[near], dense_tgt])
+        if fi.compose == "refine":  # a correction solved on the moved points, composed with the initial pose
+            dT = _weighted_svd(torch.cat([_apply(T0, virtual[near]), moved]), targets, weights, **svd)
+            T = None if dT is None else dT @ T0
+        else:
+            T = _weighted_svd(torch.cat([virtual[near], s_de]), targets, weights, **svd)
         if T is None:
             converged, T = False, T0
         info = {"num_coarse": int(corr.shape[0]), "num_keypoint_correspondences": int(len(kidx)),
@@ -662,8 +458,9 @@ class MTPCR(nn.Module):
 
         cfg = self.config
         try:
-            hyp = local_hypotheses(virtual, anchors, weights, inlier_threshold=cfg.local_matching_radius,
-                                   neighbors=cfg.hypothesis_neighbors, num_hypotheses=cfg.pose_hypotheses)
+            hyp = local_hypotheses(virtual, anchors, weights, inlier_threshold=cfg.fine.local_matching_radius,
+                                   neighbors=cfg.inference.hypothesis_neighbors,
+                                   num_hypotheses=cfg.inference.num_hypotheses)
         except ValueError:  # no group determines a rotation: keep the one weighted SVD
             return None
         T = hyp.transformations  # (H, 4, 4) float64, best score first
@@ -671,6 +468,34 @@ class MTPCR(nn.Module):
         dist = KDTree(t_de).knn(moved, 1).distances.reshape(T.shape[0], -1)
         overlap = (dist < 2.0 * cfg.voxel_size).sum(1)
         return T[int(torch.argmax(overlap))]  # argmax: the first maximum
+
+    @torch.no_grad()
+    def _coarse_ransac(self, corr: Tensor, scores: Tensor, t_nd: Tensor, s_nd: Tensor) -> Tensor | None:
+        """RANSAC (4-point samples, edge-length and distance checks) over the best-scored coarse node pairs.
+
+        The authors' inference option: the ``ransac_top_k`` coarse correspondences (C, 2) of highest score,
+        inlier distance ``ransac_threshold``, ``ransac_iterations`` hypotheses (pcreg's seeded RANSAC, seed 0).
+        Returns the (4, 4) pose, or None when fewer than 3 pairs or no hypothesis converges.
+        """
+        import warnings
+
+        from ..exceptions import ConvergenceWarning
+        from ..solvers import ransac
+
+        inf = self.config.inference
+        if corr.shape[0] < 3:
+            return None
+        order = torch.argsort(scores[corr[:, 0], corr[:, 1]], descending=True, stable=True)[: inf.ransac_top_k]
+        pairs = corr[order]
+        src = s_nd[pairs[:, 1]].double().cpu().numpy()
+        tgt = t_nd[pairs[:, 0]].double().cpu().numpy()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            result = ransac(src, tgt, distance_threshold=inf.ransac_threshold, max_iterations=inf.ransac_iterations,
+                            sample_size=min(4, len(src)), random_state=0, refine=False)
+        if not result.converged:
+            return None
+        return torch.as_tensor(result.transformation, dtype=t_nd.dtype, device=t_nd.device)
 
     def _overlap(self, feats: Tensor, compat: Tensor) -> Tensor:
         x = torch.cat([feats, compat.to(feats.dtype)], dim=1)
@@ -684,29 +509,22 @@ class MTPCR(nn.Module):
         """Kept target keypoints (K,) and their source candidates (K, P) with validity (K, P)."""
         cfg = self.config
         device = t_nd.device
-        p = min(cfg.patch_k, kp_s.shape[0])
+        p = min(cfg.keypoints.patch_k, kp_s.shape[0])
         if corr.shape[0] == 0:
             empty = torch.zeros(0, dtype=torch.long, device=device)
             return empty, torch.zeros(0, p, dtype=torch.long, device=device), torch.zeros(0, p, dtype=torch.bool,
                                                                                            device=device)
-        d2 = squared_distances(kp_t, t_nd[corr[:, 0]])
+        dist2 = squared_distances if cfg.keypoints.distances == "expanded" else _direct_squared_distances
+        d2 = dist2(kp_t, t_nd[corr[:, 0]])
         best, which = d2.min(dim=1)
-        keep = best < cfg.keypoint_node_radius**2
+        keep = best < cfg.keypoints.node_radius**2
         kidx = torch.nonzero(keep).flatten()
-        patches = squared_distances(s_nd[corr[:, 1]], kp_s).topk(p, dim=1, largest=False).indices  # (C, P)
+        patches = dist2(s_nd[corr[:, 1]], kp_s).topk(p, dim=1, largest=False).indices  # (C, P), nearest first
         cand = patches[which[kidx]]
         return kidx, cand, torch.ones_like(cand, dtype=torch.bool)
 
     def _fine_neighbors(self, moved: Tensor, t_de: Tensor) -> Tensor:
         from ..ops import knn
 
-        idx = knn(moved.double(), t_de.detach().double(), self.config.fine_k).indices
+        idx = knn(moved.double(), t_de.detach().double(), self.config.fine.k).indices
         return idx.to(moved.device)
-
-
-def _loss_config(name: str):
-    from ..losses import LOSS_PRESETS
-
-    if name not in LOSS_PRESETS:
-        raise ValueError(f"unknown loss preset {name!r}; choose one of {sorted(LOSS_PRESETS)}")
-    return LOSS_PRESETS[name]

@@ -60,7 +60,12 @@ __all__ = [
     "ConsistencyAwareSelfAttention",
     "select_seeds",
     "select_spots",
+    "EMPTY_SEEDS",
 ]
+
+
+EMPTY_SEEDS = ("zero", "bias")
+"""Accepted ``empty_seeds`` of :class:`ConsistencyAwareSelfAttention`: the message of a cloud with no seed."""
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -691,12 +696,17 @@ class LinearAttention(MultiHeadAttention):
 class LinearTransformerLayer(_PostNormLayer):
     """:class:`LinearAttention` + residual + LayerNorm + FFN (post-norm, as :class:`TransformerLayer`).
 
+    CAST's / MT-PCR's ``LinearTransformerLayer`` (the node cross-attention before the coarse blocks) is this
+    layer with ``eps=1e-4``: ``phi(q) (phi(K)^T V) / (phi(q) . sum_j phi(k_j) + 1e-4)``, ``phi = elu + 1``, then
+    its output Linear, ``LN(x + .)`` and the post-norm FFN ``C -> 2C -> C``.
+
     Args:
         d_model: Feature width C.
         num_heads: Number of heads.
         dropout: Dropout on the residual branches.
         ffn_dim: FFN hidden width (default ``2 * d_model``).
         activation: ``"relu"`` or ``"gelu"``.
+        eps: Normaliser epsilon of :func:`linear_attention` (pcreg: 1e-6; CAST's code: 1e-4).
 
     Shape:
         - x: (B, N, C); memory: (B, M, C); key_padding_mask: (B, M)
@@ -706,12 +716,16 @@ class LinearTransformerLayer(_PostNormLayer):
         >>> import torch
         >>> LinearTransformerLayer(8, 2)(torch.randn(1, 5, 8), torch.randn(1, 9, 8)).shape
         torch.Size([1, 5, 8])
+        >>> LinearTransformerLayer(8, 2, eps=1e-4).attention.eps
+        0.0001
     """
 
     def __init__(self, d_model: int, num_heads: int, dropout: float = 0.0, ffn_dim: int | None = None,
-                 activation: str = "relu") -> None:
+                 activation: str = "relu", *, eps: float = 1e-6) -> None:
         super().__init__(d_model, dropout, ffn_dim, activation)
-        self.attention = LinearAttention(d_model, num_heads)
+        if not (isinstance(eps, (int, float)) and not isinstance(eps, bool) and eps >= 0 and math.isfinite(eps)):
+            raise ValueError(f"eps must be a finite number >= 0, got {eps!r}")
+        self.attention = LinearAttention(d_model, num_heads, eps=eps)
 
     def forward(self, x: Tensor, memory: Tensor | None = None, *,
                 key_padding_mask: Tensor | None = None) -> Tensor:
@@ -874,8 +888,10 @@ class ConsistencyAwareSelfAttention(_PostNormLayer):
     """CAST's consistency-aware self-attention layer: every node attends to the seed nodes of its own cloud.
 
     ``h = LayerNorm(x + MHA(x, x[seeds], key_padding_mask=seed_padding_mask)); out = LayerNorm(h + FFN(h))``.
-    All nodes of a cloud share one seed set (see :func:`select_seeds`). A cloud with no valid seed gets a zero
-    attention message (the output is then ``LayerNorm(h + FFN(h))`` with ``h = LayerNorm(x)``).
+    All nodes of a cloud share one seed set (see :func:`select_seeds`). A cloud with no valid seed gets, with
+    ``empty_seeds="zero"`` (default), a zero attention message (the output is then ``LayerNorm(h + FFN(h))``
+    with ``h = LayerNorm(x)``); with ``empty_seeds="bias"`` the message is what the output projection makes of
+    an empty weighted sum, its bias ``proj_out.bias``: CAST's code, whose seed count is then 0.
 
     Args:
         d_model: Feature width C.
@@ -883,6 +899,7 @@ class ConsistencyAwareSelfAttention(_PostNormLayer):
         dropout: Dropout.
         ffn_dim: FFN hidden width (default ``2 * d_model``).
         activation: ``"relu"`` or ``"gelu"``.
+        empty_seeds: ``"zero"`` or ``"bias"`` (CAST's code), the message of a cloud without seeds.
 
     Shape:
         - x: (B, N, C); seed_indices: (B, K) long into ``x``; seed_padding_mask: (B, K) bool, True = unused
@@ -899,19 +916,29 @@ class ConsistencyAwareSelfAttention(_PostNormLayer):
     """
 
     def __init__(self, d_model: int, num_heads: int, dropout: float = 0.0, ffn_dim: int | None = None,
-                 activation: str = "relu") -> None:
+                 activation: str = "relu", *, empty_seeds: str = "zero") -> None:
         super().__init__(d_model, dropout, ffn_dim, activation)
+        if empty_seeds not in EMPTY_SEEDS:
+            raise ValueError(f"empty_seeds must be one of {', '.join(map(repr, EMPTY_SEEDS))}; got {empty_seeds!r}")
+        self.empty_seeds = empty_seeds
         self.attention = MultiHeadAttention(d_model, num_heads, dropout)
 
     def forward(self, x: Tensor, seed_indices: Tensor, seed_padding_mask: Tensor | None = None, *,
                 return_weights: bool = False) -> Tensor | tuple[Tensor, Tensor]:
         """Update ``x`` from its seed nodes."""
-        c = self.attention.d_model
+        att = self.attention
+        c = att.d_model
         _check_tensor(x, "x", 3, f"(B, N, {c})", last=c)
         idx, _ = _check_indices(seed_indices, "seed_indices", "(B, K)", 2, x.shape[0], x.shape[1],
                                 seed_padding_mask, "seed_padding_mask")
         seeds = gather_tokens(x, idx)
-        msg, w = self.attention(x, seeds, key_padding_mask=seed_padding_mask, return_weights=True)
+        if self.empty_seeds == "bias":
+            q, k, v = att._qkv(x, seeds, None)
+            out, w = masked_attention(q, k, v, key_padding_mask=seed_padding_mask, dropout_p=att.dropout,
+                                      training=self.training)
+            msg = att.proj_out(_merge_heads(out))  # an all-padded cloud: zero sum, so the bias
+        else:
+            msg, w = att(x, seeds, key_padding_mask=seed_padding_mask, return_weights=True)
         out = self._finish(x, msg)
         return (out, w) if return_weights else out
 
@@ -929,6 +956,14 @@ def select_seeds(confidence: Tensor, compatibility: Tensor, num_seeds: int = 48,
     does) or at/above (``"above"``, the stated intent of "consistent seeds"; the paper could not be checked)
     ``threshold * max(compatibility)``; the seeds are the at most ``num_seeds`` candidates of highest
     confidence. Each cloud of the batch gets its own count; unused slots are flagged in the padding mask.
+
+    CAST's code (``seeding``) computes ``topk(candidate * confidence, min(#candidates, num_seeds))`` with the
+    minimum count over the batch (one pair per batch there). That is the same seed set: a candidate's
+    confidence is > 0 (its compatibility is at least ``1/N``, from ``j = i``, and its dual-softmax score is
+    positive), so no non-candidate (score 0) enters, and when fewer than ``num_seeds`` nodes qualify both keep
+    exactly those (here with padded slots). Seeds are listed by decreasing confidence in both (ties:
+    ``torch.topk``'s choice). No candidate at all (every node at or above the threshold) gives no seed: see
+    ``empty_seeds`` of :class:`ConsistencyAwareSelfAttention` for what the attention then does.
 
     Args:
         confidence: Matching confidence per node (CAST: ``max_j S_ij * c_i``).

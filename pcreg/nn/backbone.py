@@ -9,6 +9,24 @@ Layout (section 1.1 of the CAST reference): a KPConv block and a residual block 
 i >= 1 a strided residual block (level i - 1 radius, max-pooled shortcut) then two residual blocks, the
 channel count doubling per level; a decoder of nearest upsampling, concatenation and a unary block back
 to level 1.
+
+Every place where pcreg's function differs from the authors' code (CAST's ``models/kpconv``, which MT-PCR
+uses unchanged, and its ``preprocess``) is a named option whose default is pcreg's behaviour; the values
+of the authors' code are :data:`UPSTREAM_OPTIONS` (presets ``"cast-*"`` and ``"mtpcr-*"`` in
+:data:`PRESETS`):
+
+| option | pcreg (default) | authors' code |
+|---|---|---|
+| ``neighbor_order`` | the K nearest within the radius | ``"index"``: the first K by index (``ball_query``) |
+| ``subsample_origin`` | voxel grid at each cloud's minimum corner | ``"zero"``: cells ``floor(p / voxel)`` |
+| ``bias`` | no bias in Linear layers before a GroupNorm, none in KPConv | ``True``: biases everywhere |
+| ``kpconv_normalization`` | divide by the non-padding neighbours | ``"positive"``: by those whose feature sum is > 0 |
+| ``pool_padding`` | padding ignored by the strided max-pool | ``"zero"``: padding rows are 0 in the max |
+| ``decoder_norm`` | level-1 decoder a plain Linear | ``True``: Linear + GroupNorm + LeakyReLU |
+| ``kernel_disposition`` | the shipped kernel points | ``"random"``: turned about z and jittered, per layer |
+| ``kpconv_init`` | uniform ``+-sqrt(3 / C_in)`` | ``"torch"``: ``kaiming_uniform_(a=sqrt(5))`` on (P, C_in, C_out) |
+| ``kpconv_distance`` | influence distances by ``|o|^2 - 2 o.k + |k|^2`` | ``"direct"``: from the differences |
+| ``input_voxel_size`` | level 0 at ``voxel_size`` | MT-PCR: 0.02 (3DMatch), 0.2 (KITTI) |
 """
 
 from __future__ import annotations
@@ -23,9 +41,12 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from .kpconv import KPConv
+from ..config import ConfigSection
+from ..ops.neighbors import NEIGHBOR_ORDERS
+from .kpconv import _COUNT_MODES, _DISPOSITIONS, _DISTANCE_MODES, _INIT_MODES, KPConv
 
 __all__ = [
+    "BackboneConfig",
     "BackbonePreset",
     "KPConvBlock",
     "KPConvFPN",
@@ -33,6 +54,7 @@ __all__ = [
     "PackedGroupNorm",
     "Pyramid",
     "ResidualBlock",
+    "UPSTREAM_OPTIONS",
     "UnaryBlock",
     "UpsampleBlock",
     "build_pyramid",
@@ -40,7 +62,38 @@ __all__ = [
     "nearest_upsample",
 ]
 
-_SLOPE = 0.1
+_SLOPE = 0.1  # LeakyReLU slope, 0.1 in the authors' code too
+POOL_PADDINGS = ("ignore", "zero")
+SUBSAMPLE_ORIGINS = ("cloud_min", "zero")
+
+UPSTREAM_OPTIONS: dict[str, Any] = {
+    "neighbor_order": "index",
+    "subsample_origin": "zero",
+    "bias": True,
+    "kpconv_normalization": "positive",
+    "pool_padding": "zero",
+    "decoder_norm": True,
+    "kernel_disposition": "random",
+    "kpconv_init": "torch",
+    "kpconv_distance": "direct",
+}
+"""The option values of the authors' backbone (CAST ``models/kpconv`` and ``preprocess``, used by MT-PCR).
+
+``PRESETS["3dmatch"].replace(input_voxel_size=0.02, **UPSTREAM_OPTIONS)`` is MT-PCR's 3DMatch backbone
+(the ``"mtpcr-3dmatch"`` preset); the data voxel ``input_voxel_size`` is per dataset.
+"""
+
+
+def _check_choice(value: Any, name: str, options: Sequence[str]) -> str:
+    if not isinstance(value, str) or value not in options:
+        raise ValueError(f"{name} must be one of {tuple(options)}, got {value!r}")
+    return value
+
+
+def _check_flag(value: Any, name: str) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -59,12 +112,15 @@ def _cloud_ids(lengths: Tensor | None, n: int, device: torch.device) -> tuple[Te
     return torch.repeat_interleave(torch.arange(lengths.shape[0], device=device), lengths), lengths.shape[0]
 
 
-def max_pool(features: Tensor, neighbors: Tensor) -> Tensor:
-    """Max of the features over each padded neighbourhood (0 for a neighbourhood with no valid entry).
+def max_pool(features: Tensor, neighbors: Tensor, padding: str = "ignore") -> Tensor:
+    """Max of the features over each padded neighbourhood.
 
     Args:
         features: (Ns, C) support features.
         neighbors: (Nq, K) int64 indices into the supports, padded with ``Ns``.
+        padding: ``"ignore"`` (default): the max over the valid entries only (0 for a neighbourhood with
+            none); ``"zero"`` (the authors' ``maxpool``): padding slots hold a zero row, so a row with
+            padding pools ``max(0, max over its valid entries)`` per channel.
 
     Returns:
         (Nq, C) pooled features.
@@ -72,14 +128,19 @@ def max_pool(features: Tensor, neighbors: Tensor) -> Tensor:
     Shape:
         - features: (Ns, C), neighbors: (Nq, K) -> (Nq, C)
 
+    Raises:
+        ValueError: unknown ``padding``.
+
     Examples:
         >>> import torch
         >>> from pcreg.nn.backbone import max_pool
-        >>> max_pool(torch.tensor([[1.0], [-2.0], [3.0]]), torch.tensor([[0, 1], [1, 3], [3, 3]]))
-        tensor([[ 1.],
-                [-2.],
-                [ 0.]])
+        >>> f, nb = torch.tensor([[1.0], [-2.0], [3.0]]), torch.tensor([[0, 1], [1, 3], [3, 3]])
+        >>> max_pool(f, nb).flatten(), max_pool(f, nb, padding="zero").flatten()
+        (tensor([ 1., -2.,  0.]), tensor([1., 0., 0.]))
     """
+    if _check_choice(padding, "padding", POOL_PADDINGS) == "zero":
+        padded = torch.cat([features, features.new_zeros((1, features.shape[1]))], dim=0)
+        return padded[neighbors].max(dim=1).values
     padded = torch.cat([features, features.new_full((1, features.shape[1]), -math.inf)], dim=0)
     pooled = padded[neighbors].max(dim=1).values
     return torch.where(torch.isneginf(pooled), torch.zeros_like(pooled), pooled)
@@ -171,8 +232,10 @@ class UnaryBlock(nn.Module):
         in_channels: C_in.
         out_channels: C_out.
         group_norm: number of groups.
-        has_norm: apply the GroupNorm; without it the block is a plain Linear (with bias).
+        has_norm: apply the GroupNorm; without it the block is a plain Linear (always with a bias).
         has_relu: apply the LeakyReLU.
+        bias: give the Linear a bias also when a GroupNorm follows it (default False: the norm's shift
+            makes it redundant; the authors' ``UnaryBlock`` has one, ``bias=True``).
 
     Shape:
         - Input: (N, C_in), optional (B,) lengths
@@ -186,9 +249,9 @@ class UnaryBlock(nn.Module):
     """
 
     def __init__(self, in_channels: int, out_channels: int, group_norm: int, *, has_norm: bool = True,
-                 has_relu: bool = True) -> None:
+                 has_relu: bool = True, bias: bool = False) -> None:
         super().__init__()
-        self.linear = nn.Linear(in_channels, out_channels, bias=not has_norm)
+        self.linear = nn.Linear(in_channels, out_channels, bias=_check_flag(bias, "bias") or not has_norm)
         self.norm = PackedGroupNorm(group_norm, out_channels) if has_norm else None
         self.has_relu = has_relu
 
@@ -209,6 +272,13 @@ class KPConvBlock(nn.Module):
         radius: KPConv radius.
         sigma: KPConv influence distance.
         group_norm: number of groups.
+        bias: KPConv bias (the authors' code: True).
+        kpconv_normalization: the KPConv's ``neighbor_count``: ``"valid"`` (default) or ``"positive"``
+            (the authors' code); see :func:`pcreg.nn.kpconv.kernel_point_conv`.
+        kernel_disposition: ``"fixed"`` (default) or ``"random"`` (the authors' code); see
+            :class:`pcreg.nn.KPConv`.
+        kpconv_init: the KPConv's ``init``: ``"fan_in"`` (default) or ``"torch"`` (the authors' code).
+        kpconv_distance: the KPConv's ``distance``: ``"expanded"`` (default) or ``"direct"`` (the authors').
 
     Shape:
         - Input: features (Ns, C_in), query_points (Nq, 3), support_points (Ns, 3), neighbors (Nq, K),
@@ -227,9 +297,16 @@ class KPConvBlock(nn.Module):
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 15, *, radius: float, sigma: float,
-                 group_norm: int) -> None:
+                 group_norm: int, bias: bool = False, kpconv_normalization: str = "valid",
+                 kernel_disposition: str = "fixed", kpconv_init: str = "fan_in",
+                 kpconv_distance: str = "expanded") -> None:
         super().__init__()
-        self.conv = KPConv(in_channels, out_channels, kernel_size, radius=radius, sigma=sigma)
+        self.conv = KPConv(in_channels, out_channels, kernel_size, radius=radius, sigma=sigma,
+                           bias=_check_flag(bias, "bias"),
+                           neighbor_count=_check_choice(kpconv_normalization, "kpconv_normalization", _COUNT_MODES),
+                           init=_check_choice(kpconv_init, "kpconv_init", _INIT_MODES),
+                           distance=_check_choice(kpconv_distance, "kpconv_distance", _DISTANCE_MODES),
+                           kernel_disposition=_check_choice(kernel_disposition, "kernel_disposition", _DISPOSITIONS))
         self.norm = PackedGroupNorm(group_norm, out_channels)
 
     def forward(self, features: Tensor, query_points: Tensor, support_points: Tensor, neighbors: Tensor,
@@ -243,7 +320,8 @@ class ResidualBlock(nn.Module):
 
     The shortcut is the identity (or a unary projection when C_in != C_out, without activation); a
     strided block (queries are the next, coarser level) first max-pools the input over each query's
-    neighbourhood. The sum goes through LeakyReLU(0.1).
+    neighbourhood (:func:`max_pool`). The sum goes through LeakyReLU(0.1). The first unary is left out
+    when C_in = C_out / 4. This is the layout of the authors' ``ResidualBlock``.
 
     Args:
         in_channels: C_in.
@@ -253,6 +331,11 @@ class ResidualBlock(nn.Module):
         sigma: KPConv influence distance.
         group_norm: number of groups.
         strided: the queries differ from the supports (downsampling).
+        bias: biases in the three Linear layers and the KPConv (the authors' code: True).
+        kpconv_normalization, kernel_disposition, kpconv_init, kpconv_distance: of the KPConv, see
+            :class:`KPConvBlock`.
+        pool_padding: the strided shortcut's :func:`max_pool` ``padding``: ``"ignore"`` (default) or
+            ``"zero"`` (the authors' code).
 
     Shape:
         - Input: features (Ns, C_in), query_points (Nq, 3), support_points (Ns, 3), neighbors (Nq, K),
@@ -272,16 +355,22 @@ class ResidualBlock(nn.Module):
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 15, *, radius: float, sigma: float,
-                 group_norm: int, strided: bool = False) -> None:
+                 group_norm: int, strided: bool = False, bias: bool = False, kpconv_normalization: str = "valid",
+                 kernel_disposition: str = "fixed", kpconv_init: str = "fan_in", kpconv_distance: str = "expanded",
+                 pool_padding: str = "ignore") -> None:
         super().__init__()
         mid = out_channels // 4
         if mid < 1:
             raise ValueError(f"out_channels must be >= 4 for a residual block, got {out_channels}")
+        bias = _check_flag(bias, "bias")
         self.strided = strided
-        self.unary1 = UnaryBlock(in_channels, mid, group_norm) if in_channels != mid else None
-        self.conv = KPConvBlock(mid, mid, kernel_size, radius=radius, sigma=sigma, group_norm=group_norm)
-        self.unary2 = UnaryBlock(mid, out_channels, group_norm, has_relu=False)
-        self.shortcut = (UnaryBlock(in_channels, out_channels, group_norm, has_relu=False)
+        self.pool_padding = _check_choice(pool_padding, "pool_padding", POOL_PADDINGS)
+        self.unary1 = UnaryBlock(in_channels, mid, group_norm, bias=bias) if in_channels != mid else None
+        self.conv = KPConvBlock(mid, mid, kernel_size, radius=radius, sigma=sigma, group_norm=group_norm, bias=bias,
+                                kpconv_normalization=kpconv_normalization, kernel_disposition=kernel_disposition,
+                                kpconv_init=kpconv_init, kpconv_distance=kpconv_distance)
+        self.unary2 = UnaryBlock(mid, out_channels, group_norm, has_relu=False, bias=bias)
+        self.shortcut = (UnaryBlock(in_channels, out_channels, group_norm, has_relu=False, bias=bias)
                          if in_channels != out_channels else None)
 
     def forward(self, features: Tensor, query_points: Tensor, support_points: Tensor, neighbors: Tensor,
@@ -290,7 +379,7 @@ class ResidualBlock(nn.Module):
         x = self.unary1(features, support_lengths) if self.unary1 is not None else features
         x = self.conv(x, query_points, support_points, neighbors, query_lengths, influence)
         x = self.unary2(x, query_lengths)
-        short = max_pool(features, neighbors) if self.strided else features
+        short = max_pool(features, neighbors, self.pool_padding) if self.strided else features
         if self.shortcut is not None:
             short = self.shortcut(short, query_lengths)
         return F.leaky_relu(x + short, _SLOPE)
@@ -355,24 +444,58 @@ class Pyramid:
                        move(self.upsampling), list(self.radii))
 
 
+def _subsample_zero_origin(points: Tensor, voxel_size: float, lengths: Tensor) -> tuple[Tensor, Tensor]:
+    """Voxel barycentres with the grid anchored at the coordinate origin: voxel ``floor(p / voxel_size)``.
+
+    MinkowskiEngine's quantization (the authors' ``grid_subsample_gpu``); first-occurrence order, per cloud,
+    accumulated in float64 like :func:`pcreg.ops.grid_subsample` (which anchors each cloud's grid at its
+    minimum corner instead).
+    """
+    from ..ops import _kernels as K
+    from ..ops._prep import check_grid_scale, offsets_of, prepare_lengths, prepare_points
+
+    prep = prepare_points(points, "points")
+    pts = prep.points
+    lens = prepare_lengths(lengths, pts.shape[0], "lengths")
+    check_grid_scale(float(np.abs(pts).max(initial=0.0)), voxel_size, "voxel_size",
+                     "points (voxel grid at the origin, subsample_origin='zero')", 1e9)
+    origins = np.zeros((lens.shape[0], 3))
+    inverse, m, _, _, voxel_offsets = K.voxelize(pts, offsets_of(lens), origins, float(voxel_size),
+                                                 K.table_capacity(pts.shape[0]))
+    centres = K.barycenters(pts, inverse, m)
+    return prep.wrap_float(centres), torch.from_numpy(np.diff(voxel_offsets))
+
+
 def build_pyramid(points: Any, lengths: Any = None, *, num_stages: int, voxel_size: float,
-                  radius_multiplier: float, neighbor_limits: Sequence[int]) -> Pyramid:
+                  radius_multiplier: float, neighbor_limits: Sequence[int], neighbor_order: str = "nearest",
+                  subsample_origin: str = "cloud_min") -> Pyramid:
     """Subsample a packed batch into a KPConv pyramid and compute all neighbour indices (CAST section 1.0).
 
-    Level 0 is ``points`` as given (already voxelized at ``voxel_size`` by the data loader); level i >= 1
-    is :func:`~pcreg.ops.grid_subsample` of level i - 1 at ``voxel_size * 2**i``. With
-    ``r_i = voxel_size * radius_multiplier * 2**i`` and ``K_i = neighbor_limits[i]``: level-i neighbours
-    are the ``K_i`` nearest within ``r_i``; subsampling neighbours (level i + 1 into level i) use ``r_i``
-    and ``K_i``; upsampling indices are the nearest level i + 1 point (kNN, k = 1). All searches stay
-    within each cloud.
+    Level 0 is ``points`` as given (already voxelized by the data loader, at ``voxel_size`` or at the
+    data voxel :attr:`BackboneConfig.input_voxel_size`); level i >= 1 is the voxel barycentres of level
+    i - 1 at ``voxel_size * 2**i``. With ``r_i = voxel_size * radius_multiplier * 2**i`` and
+    ``K_i = neighbor_limits[i]``: level-i neighbours are level-i points within ``r_i``, at most ``K_i``;
+    subsampling neighbours (level i + 1 queries into level i) use ``r_i`` and ``K_i``; upsampling indices
+    are the nearest level i + 1 point of each level i point (kNN, k = 1). All searches stay within each
+    cloud; every index array is padded with its level's number of points. This is the level structure of
+    the authors' ``preprocess`` (their ``init_radius`` is ``voxel_size * radius_multiplier``).
 
     Args:
         points: (N, 3) numpy array or torch tensor (float); a packed batch when ``lengths`` is given.
         lengths: (B,) cloud sizes summing to N, or None for one cloud.
         num_stages: L >= 1.
-        voxel_size: level-0 voxel size, > 0.
+        voxel_size: the model voxel, > 0: level i >= 1 is at ``voxel_size * 2**i``.
         radius_multiplier: neighbour radius in voxels (2.5 on 3DMatch, 3 on KITTI).
         neighbor_limits: L neighbour limits (see :func:`~pcreg.ops.calibrate_neighbor_limits`).
+        neighbor_order: which neighbours every radius search keeps (:func:`~pcreg.ops.radius_neighbors`'
+            ``order``): ``"nearest"`` (default): the ``K_i`` nearest within ``r_i`` (inclusive);
+            ``"index"`` (the authors' code, pytorch3d ``ball_query``): the first ``K_i`` in the level's
+            point order within ``r_i`` (strict), so the result depends on the order of the points.
+        subsample_origin: where the voxel grid of levels >= 1 is anchored: ``"cloud_min"`` (default,
+            :func:`~pcreg.ops.grid_subsample`): at each cloud's minimum corner, so the pyramid moves with
+            a translated cloud; ``"zero"`` (the authors' code, MinkowskiEngine): at the coordinate origin,
+            voxel ``floor(p / voxel)``. Both put voxels in first-occurrence order (MinkowskiEngine's order
+            is its own, which matters only with ``neighbor_order="index"``).
 
     Returns:
         A :class:`Pyramid` of torch tensors on the input's device (numpy input gives CPU tensors), points
@@ -380,11 +503,12 @@ def build_pyramid(points: Any, lengths: Any = None, *, num_stages: int, voxel_si
 
     Shape:
         - points: (N, 3), lengths: (B,)
-        - Pyramid.points[i]: (N_i, 3), neighbors[i]: (N_i, K_i)
+        - Pyramid.points[i]: (N_i, 3), neighbors[i]: (N_i, K_i), subsampling[i]: (N_{i+1}, K_i),
+          upsampling[i]: (N_i, 1)
 
     Raises:
-        ValueError: bad points/lengths (from :mod:`pcreg.ops`), ``num_stages`` < 1, or ``neighbor_limits``
-            not L positive ints.
+        ValueError: bad points/lengths (from :mod:`pcreg.ops`), ``num_stages`` < 1, ``neighbor_limits``
+            not L positive ints, or an unknown ``neighbor_order`` / ``subsample_origin``.
 
     Examples:
         >>> import numpy as np
@@ -409,6 +533,8 @@ def build_pyramid(points: Any, lengths: Any = None, *, num_stages: int, voxel_si
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not v > 0 \
                 or not math.isfinite(v):
             raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+    order = _check_choice(neighbor_order, "neighbor_order", NEIGHBOR_ORDERS)
+    origin = _check_choice(subsample_origin, "subsample_origin", SUBSAMPLE_ORIGINS)
     if isinstance(points, Tensor):
         device = points.device
         pts = points.detach().cpu()
@@ -422,17 +548,22 @@ def build_pyramid(points: Any, lengths: Any = None, *, num_stages: int, voxel_si
                            dtype=torch.long)
     pts_list, len_list = [pts], [lens]
     for i in range(1, num_stages):
-        sub = grid_subsample(pts_list[-1], voxel_size * 2.0**i, lengths=len_list[-1])
-        pts_list.append(sub.points)
-        len_list.append(sub.lengths)
+        if origin == "zero":
+            sub_points, sub_lengths = _subsample_zero_origin(pts_list[-1], voxel_size * 2.0**i, len_list[-1])
+        else:
+            sub = grid_subsample(pts_list[-1], voxel_size * 2.0**i, lengths=len_list[-1])
+            sub_points, sub_lengths = sub.points, sub.lengths
+        pts_list.append(sub_points)
+        len_list.append(sub_lengths)
     radii = [voxel_size * radius_multiplier * 2.0**i for i in range(num_stages)]
     nbrs, subs, ups = [], [], []
     for i in range(num_stages):
         p, ln = pts_list[i], len_list[i]
-        nbrs.append(radius_neighbors(p, p, radii[i], limits[i], query_lengths=ln, support_lengths=ln))
+        nbrs.append(radius_neighbors(p, p, radii[i], limits[i], query_lengths=ln, support_lengths=ln, order=order))
         if i < num_stages - 1:
             q, ql = pts_list[i + 1], len_list[i + 1]
-            subs.append(radius_neighbors(q, p, radii[i], limits[i], query_lengths=ql, support_lengths=ln))
+            subs.append(radius_neighbors(q, p, radii[i], limits[i], query_lengths=ql, support_lengths=ln,
+                                         order=order))
             ups.append(knn(p, q, 1, query_lengths=ln, support_lengths=ql).indices)
     return Pyramid(pts_list, len_list, nbrs, subs, ups, radii).to(device)
 
@@ -441,12 +572,30 @@ def build_pyramid(points: Any, lengths: Any = None, *, num_stages: int, voxel_si
 # presets and network
 
 
+def _positive_number(value: Any, name: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not value > 0 \
+            or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+
 @dataclass(frozen=True)
-class BackbonePreset:
-    """Network and pyramid hyperparameters of a KPConv-FPN configuration.
+class BackboneConfig(ConfigSection):
+    """Network and pyramid hyperparameters of a KPConv-FPN configuration (the ``backbone`` section of MT-PCR).
 
     ``init_radius = voxel_size * radius_multiplier`` and ``init_sigma = voxel_size * sigma_multiplier``,
-    so ``dataclasses.replace(preset, voxel_size=...)`` rescales the whole geometry.
+    so ``config.replace(voxel_size=...)`` rescales the whole geometry. Level ``i`` of the pyramid has the
+    voxel :attr:`voxel_sizes` ``[i]`` (level 0: :attr:`level0_voxel_size`; level i >= 1:
+    ``voxel_size * 2**i``, subsampled from level i - 1), the neighbour and KPConv radius
+    ``init_radius * 2**i`` (:attr:`radii`) and the KPConv sigma ``init_sigma * 2**i``; a strided block
+    that pools level i into level i + 1 works at the level-i radius. This is the authors' ``preprocess``,
+    whose ``init_radius`` / ``init_sigma`` are configured directly (0.0625 / 0.05 on 3DMatch,
+    0.9 / 0.6 on KITTI).
+
+    Every option after ``max_points`` has pcreg's behaviour as default; :data:`UPSTREAM_OPTIONS` holds the
+    values that compute the authors' function. :meth:`model_kwargs` passes the network options to
+    :class:`KPConvFPN`, :meth:`pyramid_kwargs` the pyramid options to :func:`build_pyramid`;
+    ``max_points`` and ``input_voxel_size`` describe level 0, which the data loader makes
+    (:meth:`pcreg.models.MTPCR.preprocess`).
 
     Attributes:
         num_stages: L.
@@ -455,15 +604,47 @@ class BackbonePreset:
         output_dim: channels of the decoded level-1 features.
         kernel_size: number of kernel points.
         group_norm: GroupNorm groups.
-        voxel_size: level-0 voxel size.
+        voxel_size: the model voxel: levels >= 1 and all radii and sigmas derive from it.
         radius_multiplier: neighbour radius in voxels.
         sigma_multiplier: KPConv sigma in voxels.
         neighbor_limits: per-level neighbour limits.
+        max_points: at most this many level-0 points per cloud (a seeded random subset; None: all), used by
+            :meth:`pcreg.models.MTPCR.preprocess`.
+        input_voxel_size: the data voxel of level 0, > 0, or None (default) for ``voxel_size``. Used by
+            :mod:`pcreg.models` to voxelize the input; levels >= 1 and the radii do not depend on it. The
+            authors' MT-PCR voxelizes 3DMatch at 0.02 and KITTI at 0.2 while the model voxel is 0.025 /
+            0.3 (CAST: the same 0.025 / 0.3 for both).
+        neighbor_order: ``"nearest"`` (default) or ``"index"`` (the authors' ``ball_query``); see
+            :func:`build_pyramid`.
+        subsample_origin: ``"cloud_min"`` (default) or ``"zero"`` (the authors' MinkowskiEngine grid); see
+            :func:`build_pyramid`.
+        bias: False (default): no bias in the Linear layers followed by a GroupNorm nor in the KPConvs
+            (the level-1 decoder's plain Linear keeps its bias); True (the authors' code): biases in
+            every Linear and KPConv (new ``bias`` entries in the state dict).
+        kpconv_normalization: what each KPConv divides its sum by: ``"valid"`` (default): the number of
+            non-padding neighbours; ``"positive"`` (the authors' code): the number of neighbours whose input
+            feature row sums to > 0, at least 1.
+        pool_padding: the strided blocks' max-pool shortcut: ``"ignore"`` (default): over the valid
+            neighbours only; ``"zero"`` (the authors' code): padding slots count as zero rows.
+        decoder_norm: False (default): the level-1 decoder is a plain Linear (with bias); True (the
+            authors' code): Linear + GroupNorm + LeakyReLU like the other decoders.
+        kernel_disposition: ``"fixed"`` (default): every KPConv uses the shipped disposition; ``"random"``
+            (the authors' code): each KPConv turns it by a random angle about z and jitters it with
+            N(0, 0.01) noise (:func:`pcreg.nn.kpconv.random_kernel_points`), drawn from torch's global
+            generator at construction (``torch.manual_seed`` first for a reproducible model); the kernel
+            points are a buffer of each KPConv in either case, so a checkpoint carries them.
+        kpconv_init: KPConv weight initialisation: ``"fan_in"`` (default) or ``"torch"`` (the authors'
+            ``kaiming_uniform_(a=sqrt(5))``); see :class:`pcreg.nn.KPConv`. Only the initial weights differ.
+        kpconv_distance: ``"expanded"`` (default) or ``"direct"`` (the authors' rounding); see
+            :func:`pcreg.nn.kpconv.kernel_influence`.
 
     Examples:
-        >>> from pcreg.nn.backbone import PRESETS
+        >>> from pcreg.nn.backbone import PRESETS, UPSTREAM_OPTIONS
         >>> PRESETS["3dmatch"].init_radius, PRESETS["kitti"].init_sigma
         (0.0625, 0.6)
+        >>> cfg = PRESETS["3dmatch"].replace(input_voxel_size=0.02, **UPSTREAM_OPTIONS)
+        >>> cfg.voxel_sizes, cfg.radii
+        ((0.02, 0.05, 0.1, 0.2), (0.0625, 0.125, 0.25, 0.5))
     """
 
     num_stages: int
@@ -476,6 +657,48 @@ class BackbonePreset:
     radius_multiplier: float
     sigma_multiplier: float
     neighbor_limits: tuple[int, ...]
+    max_points: int | None = 30000
+    input_voxel_size: float | None = None
+    neighbor_order: str = "nearest"
+    subsample_origin: str = "cloud_min"
+    bias: bool = False
+    kpconv_normalization: str = "valid"
+    pool_padding: str = "ignore"
+    decoder_norm: bool = False
+    kernel_disposition: str = "fixed"
+    kpconv_init: str = "fan_in"
+    kpconv_distance: str = "expanded"
+
+    def validate(self) -> None:
+        """Raise ValueError / TypeError naming the first bad option."""
+        name = type(self).__name__
+        if self.max_points is not None and (isinstance(self.max_points, bool) or not isinstance(self.max_points, int)
+                                            or self.max_points < 16):
+            raise ValueError(f"{name}.max_points must be None or an int >= 16, got {self.max_points!r}")
+        if self.input_voxel_size is not None:
+            _positive_number(self.input_voxel_size, f"{name}.input_voxel_size (None: voxel_size)")
+        for field, options in (("neighbor_order", NEIGHBOR_ORDERS), ("subsample_origin", SUBSAMPLE_ORIGINS),
+                               ("kpconv_normalization", _COUNT_MODES), ("pool_padding", POOL_PADDINGS),
+                               ("kernel_disposition", _DISPOSITIONS), ("kpconv_init", _INIT_MODES),
+                               ("kpconv_distance", _DISTANCE_MODES)):
+            _check_choice(getattr(self, field), f"{name}.{field}", options)
+        for field in ("bias", "decoder_norm"):
+            object.__setattr__(self, field, _check_flag(getattr(self, field), f"{name}.{field}"))
+
+    @property
+    def level0_voxel_size(self) -> float:
+        """Voxel of the level-0 points (the input voxelization): ``input_voxel_size``, else ``voxel_size``."""
+        return self.voxel_size if self.input_voxel_size is None else self.input_voxel_size
+
+    @property
+    def voxel_sizes(self) -> tuple[float, ...]:
+        """The voxel of each level: :attr:`level0_voxel_size`, then ``voxel_size * 2**i``."""
+        return (self.level0_voxel_size, *(self.voxel_size * 2.0**i for i in range(1, self.num_stages)))
+
+    @property
+    def radii(self) -> tuple[float, ...]:
+        """The neighbour (and KPConv) radius of each level, ``init_radius * 2**i``."""
+        return tuple(self.init_radius * 2.0**i for i in range(self.num_stages))
 
     @property
     def init_radius(self) -> float:
@@ -491,23 +714,48 @@ class BackbonePreset:
         """Keyword arguments of :class:`KPConvFPN`."""
         return dict(input_dim=self.input_dim, output_dim=self.output_dim, init_dim=self.init_dim,
                     kernel_size=self.kernel_size, init_radius=self.init_radius, init_sigma=self.init_sigma,
-                    group_norm=self.group_norm, num_stages=self.num_stages)
+                    group_norm=self.group_norm, num_stages=self.num_stages, bias=self.bias,
+                    kpconv_normalization=self.kpconv_normalization, pool_padding=self.pool_padding,
+                    decoder_norm=self.decoder_norm, kernel_disposition=self.kernel_disposition,
+                    kpconv_init=self.kpconv_init, kpconv_distance=self.kpconv_distance)
 
     def pyramid_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :func:`build_pyramid`."""
         return dict(num_stages=self.num_stages, voxel_size=self.voxel_size,
-                    radius_multiplier=self.radius_multiplier, neighbor_limits=list(self.neighbor_limits))
+                    radius_multiplier=self.radius_multiplier, neighbor_limits=list(self.neighbor_limits),
+                    neighbor_order=self.neighbor_order, subsample_origin=self.subsample_origin)
 
 
-PRESETS: dict[str, BackbonePreset] = {
-    # CAST config/3dmatch.json
-    "3dmatch": BackbonePreset(4, 1, 64, 256, 15, 32, 0.025, 2.5, 2.0, (26, 21, 22, 25)),
-    # CAST config/kitti.json
-    "kitti": BackbonePreset(5, 1, 64, 256, 15, 32, 0.3, 3.0, 2.0, (35, 35, 36, 37, 41)),
-    # small network for CPU training, on LiDAR-scale geometry (replace voxel_size for other data)
-    "cpu-small": BackbonePreset(4, 1, 16, 32, 15, 8, 0.3, 3.0, 2.0, (24, 24, 24, 24)),
-}
-"""Backbone presets by name: CAST's 3DMatch and KITTI configs, and a small one for CPU training."""
+BackbonePreset = BackboneConfig
+"""The former name of :class:`BackboneConfig`."""
+
+
+def _presets() -> dict[str, BackboneConfig]:
+    # CAST config/3dmatch.json and config/kitti.json (MT-PCR's are the same but for the data voxel)
+    m3 = BackboneConfig(4, 1, 64, 256, 15, 32, 0.025, 2.5, 2.0, (26, 21, 22, 25))
+    kitti = BackboneConfig(5, 1, 64, 256, 15, 32, 0.3, 3.0, 2.0, (35, 35, 36, 37, 41))
+    return {
+        "3dmatch": m3,
+        "kitti": kitti,
+        # small network for CPU training, on LiDAR-scale geometry (replace voxel_size for other data)
+        "cpu-small": BackboneConfig(4, 1, 16, 32, 15, 8, 0.3, 3.0, 2.0, (24, 24, 24, 24), max_points=4000),
+        # the authors' backbones: CAST voxelizes the data at the model voxel, MT-PCR at 0.02 / 0.2
+        "cast-3dmatch": m3.replace(**UPSTREAM_OPTIONS),
+        "cast-kitti": kitti.replace(**UPSTREAM_OPTIONS),
+        "mtpcr-3dmatch": m3.replace(input_voxel_size=0.02, **UPSTREAM_OPTIONS),
+        "mtpcr-kitti": kitti.replace(input_voxel_size=0.2, **UPSTREAM_OPTIONS),
+    }
+
+
+PRESETS: dict[str, BackboneConfig] = _presets()
+"""Backbone presets by name.
+
+- ``"3dmatch"``, ``"kitti"``: CAST's (and MT-PCR's) 3DMatch and KITTI numbers with pcreg's variant of every
+  option;
+- ``"cpu-small"``: the small network of the shipped weights (KITTI geometry, 0.3 voxels);
+- ``"cast-3dmatch"``, ``"cast-kitti"``, ``"mtpcr-3dmatch"``, ``"mtpcr-kitti"``: the same numbers with
+  :data:`UPSTREAM_OPTIONS`, the authors' backbone function; MT-PCR's data voxel is 0.02 / 0.2.
+"""
 
 
 class KPConvFPN(nn.Module):
@@ -516,18 +764,26 @@ class KPConvFPN(nn.Module):
     Level 0: KPConvBlock(input_dim -> init_dim), ResidualBlock(init_dim -> 2 init_dim). Level i >= 1:
     strided ResidualBlock(C -> C) at the level i - 1 radius, then ResidualBlock(C -> 2C) and
     ResidualBlock(2C -> 2C) at the level i radius (radius and sigma double per level). Decoder: from the
-    coarsest level down to level 1, nearest upsampling, concatenation with the encoder features of the
-    level and a UnaryBlock to that level's width; the level-1 decoder is a plain Linear to ``output_dim``.
+    coarsest level down to level 1, nearest upsampling, concatenation ``[upsampled coarse, encoder
+    features of the level]`` and a UnaryBlock (Linear + GroupNorm + LeakyReLU) to that level's width; the
+    level-1 decoder is a plain Linear to ``output_dim`` unless ``decoder_norm``. The module tree follows the
+    authors' ``KPConvFPN`` (their ``encoder1_1``, ``encoder1_2``, ``encoder``, ``decoder`` are
+    ``stem_conv``, ``stem_res``, ``encoders`` and ``decoders`` in reverse order); their keypoint detector
+    and descriptor live in :class:`pcreg.nn.keypoints.KeypointDetector`.
 
     Args:
         input_dim: input feature channels.
-        output_dim: channels of the level-1 output.
+        output_dim: channels of the level-1 output (the authors' code: the level-1 width ``4 init_dim``).
         init_dim: channels of the level-0 KPConv block.
         kernel_size: number of kernel points.
         init_radius: level-0 radius.
         init_sigma: level-0 KPConv sigma.
-        group_norm: GroupNorm groups (must divide ``init_dim // 2`` and every width).
+        group_norm: GroupNorm groups (must divide ``init_dim // 2`` and every width, and ``output_dim``
+            with ``decoder_norm``).
         num_stages: L >= 3.
+        bias, kpconv_normalization, pool_padding, decoder_norm, kernel_disposition, kpconv_init,
+            kpconv_distance: the options of :class:`BackboneConfig` (defaults: pcreg's function; the
+            authors' values are :data:`UPSTREAM_OPTIONS`).
 
     Shape:
         - Input: features (N_0, input_dim), a :class:`Pyramid` with L levels
@@ -548,7 +804,10 @@ class KPConvFPN(nn.Module):
     """
 
     def __init__(self, input_dim: int, output_dim: int, init_dim: int, kernel_size: int, init_radius: float,
-                 init_sigma: float, group_norm: int, num_stages: int = 4) -> None:
+                 init_sigma: float, group_norm: int, num_stages: int = 4, *, bias: bool = False,
+                 kpconv_normalization: str = "valid", pool_padding: str = "ignore", decoder_norm: bool = False,
+                 kernel_disposition: str = "fixed", kpconv_init: str = "fan_in",
+                 kpconv_distance: str = "expanded") -> None:
         super().__init__()
         if isinstance(num_stages, bool) or not isinstance(num_stages, int) or num_stages < 3:
             raise ValueError(f"num_stages must be an int >= 3 (level 1 is decoded from level 2), got {num_stages!r}")
@@ -557,18 +816,26 @@ class KPConvFPN(nn.Module):
                 f"group_norm ({group_norm}) must divide init_dim ({init_dim}) and the bottleneck width "
                 f"init_dim // 2 ({init_dim // 2})"
             )
+        bias = _check_flag(bias, "bias")
+        decoder_norm = _check_flag(decoder_norm, "decoder_norm")
+        if decoder_norm and output_dim % group_norm:
+            raise ValueError(f"group_norm ({group_norm}) must divide output_dim ({output_dim}) with decoder_norm=True")
         self.num_stages = num_stages
         self.input_dim = input_dim
         self.output_dim = output_dim
         widths = [2 * init_dim * 2**i for i in range(num_stages)]
         self.widths = widths
+        conv_opts = dict(bias=bias, kpconv_normalization=kpconv_normalization, kernel_disposition=kernel_disposition,
+                         kpconv_init=kpconv_init, kpconv_distance=kpconv_distance)
+        pool_padding = _check_choice(pool_padding, "pool_padding", POOL_PADDINGS)
 
         def res(cin: int, cout: int, level: int, strided: bool = False) -> ResidualBlock:
             return ResidualBlock(cin, cout, kernel_size, radius=init_radius * 2**level,
-                                 sigma=init_sigma * 2**level, group_norm=group_norm, strided=strided)
+                                 sigma=init_sigma * 2**level, group_norm=group_norm, strided=strided,
+                                 pool_padding=pool_padding, **conv_opts)
 
         self.stem_conv = KPConvBlock(input_dim, init_dim, kernel_size, radius=init_radius, sigma=init_sigma,
-                                     group_norm=group_norm)
+                                     group_norm=group_norm, **conv_opts)
         self.stem_res = res(init_dim, widths[0], 0)
         self.encoders = nn.ModuleList()
         for i in range(1, num_stages):
@@ -579,13 +846,13 @@ class KPConvFPN(nn.Module):
         self.decoders = nn.ModuleList()  # decoders[j] produces level j + 1
         for lvl in range(1, num_stages - 1):
             cin = widths[lvl + 1] + widths[lvl]
-            last = lvl == 1
-            self.decoders.append(UnaryBlock(cin, output_dim if last else widths[lvl], group_norm,
-                                            has_norm=not last, has_relu=not last))
+            plain = lvl == 1 and not decoder_norm
+            self.decoders.append(UnaryBlock(cin, output_dim if lvl == 1 else widths[lvl], group_norm,
+                                            has_norm=not plain, has_relu=not plain, bias=bias))
 
     @classmethod
-    def from_preset(cls, preset: str | BackbonePreset) -> KPConvFPN:
-        """Build the network of a preset: ``"3dmatch"``, ``"kitti"``, ``"cpu-small"`` or a :class:`BackbonePreset`.
+    def from_preset(cls, preset: str | BackboneConfig) -> KPConvFPN:
+        """Build the network of a preset (a key of :data:`PRESETS`) or of a :class:`BackboneConfig`.
 
         Examples:
             >>> from pcreg.nn.backbone import KPConvFPN
@@ -596,8 +863,8 @@ class KPConvFPN(nn.Module):
             if preset not in PRESETS:
                 raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
             preset = PRESETS[preset]
-        if not isinstance(preset, BackbonePreset):
-            raise TypeError(f"preset must be a name or a BackbonePreset, got {type(preset).__name__}")
+        if not isinstance(preset, BackboneConfig):
+            raise TypeError(f"preset must be a name or a BackboneConfig (BackbonePreset), got {type(preset).__name__}")
         return cls(**preset.model_kwargs())
 
     def forward(self, features: Tensor, pyramid: Pyramid) -> list[Tensor]:
@@ -614,16 +881,26 @@ class KPConvFPN(nn.Module):
         dtype = features.dtype
         pts = [p.to(dtype) for p in pyramid.points]
         lens, nbrs = pyramid.lengths, pyramid.neighbors
-        # convolutions on the same neighbourhoods with the same radius and sigma share one kernel influence
-        shared = self.stem_conv.conv.influence(pts[0], pts[0], nbrs[0])
-        x = self.stem_conv(features, pts[0], pts[0], nbrs[0], lens[0], shared)
-        x = self.stem_res(x, pts[0], pts[0], nbrs[0], lens[0], lens[0], shared)
+
+        def influence(conv: KPConv, shared: tuple[KPConv, Tensor] | None, q: Tensor, s: Tensor,
+                      nb: Tensor) -> tuple[KPConv, Tensor]:
+            # convolutions on the same neighbourhoods with the same kernel points, sigma and distance rule share
+            # one kernel influence (with random dispositions, or loaded ones, each layer has its own kernel)
+            if shared is not None and shared[0].same_influence(conv):
+                return shared
+            return conv, conv.influence(q, s, nb)
+
+        sh = influence(self.stem_conv.conv, None, pts[0], pts[0], nbrs[0])
+        x = self.stem_conv(features, pts[0], pts[0], nbrs[0], lens[0], sh[1])
+        sh = influence(self.stem_res.conv.conv, sh, pts[0], pts[0], nbrs[0])
+        x = self.stem_res(x, pts[0], pts[0], nbrs[0], lens[0], lens[0], sh[1])
         enc = [x]
         for i, (down, res1, res2) in enumerate(self.encoders, start=1):
             x = down(x, pts[i], pts[i - 1], pyramid.subsampling[i - 1], lens[i], lens[i - 1])
-            shared = res1.conv.conv.influence(pts[i], pts[i], nbrs[i])
-            x = res1(x, pts[i], pts[i], nbrs[i], lens[i], lens[i], shared)
-            x = res2(x, pts[i], pts[i], nbrs[i], lens[i], lens[i], shared)
+            sh = influence(res1.conv.conv, None, pts[i], pts[i], nbrs[i])
+            x = res1(x, pts[i], pts[i], nbrs[i], lens[i], lens[i], sh[1])
+            sh = influence(res2.conv.conv, sh, pts[i], pts[i], nbrs[i])
+            x = res2(x, pts[i], pts[i], nbrs[i], lens[i], lens[i], sh[1])
             enc.append(x)
         outs = [enc[-1]]
         x = enc[-1]
@@ -632,4 +909,3 @@ class KPConvFPN(nn.Module):
             x = self.decoders[lvl - 1](x, lens[lvl])
             outs.append(x)
         return outs[::-1]
-

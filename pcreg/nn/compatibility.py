@@ -21,9 +21,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..validation import check_option, check_scalar
+from ..validation import check_bool, check_option, check_scalar
 from .attention import MultiHeadAttention, _check_tensor, _shape
-from .backbone import UnaryBlock
+from .matching import _unary_block
 
 __all__ = ["FILTER_SIGMA_3DMATCH", "FILTER_SIGMA_KITTI", "length_compatibility", "CompatibilityGraphFilter"]
 
@@ -91,6 +91,15 @@ class CompatibilityGraphFilter(nn.Module):
 
     The output is permutation equivariant. ``K = 0`` gives an empty output.
 
+    CAST's code (``CompatibilityGraphEmbedding`` and its call in the assembled model) differs in three places, each
+    an option: its unary blocks' Linear has a **bias** (``unary_bias=True``: parameters ``unaries.{i}.linear.bias``);
+    the model passes it **detached** points (``detach_points=True``: no gradient reaches ``target_points`` and
+    ``source_points`` through this module); and its ``sigma`` is a frozen float32 *parameter* ``sigma_spat``, so
+    ``beta`` divides by ``sigma_spat ** 2`` computed from float32 ``sigma`` (``float32(0.1) ** 2`` is one float32
+    step above ``float32(0.01)``), and a checkpoint's value replaces the configured one (``sigma_as_parameter=True``
+    registers it, non-trainable, under the same name). CAST's classifier ends with the sigmoid (here
+    ``torch.sigmoid`` of the output); its returned normalised feature is unused.
+
     Args:
         feature_dim: Width of the correspondence features (CAST: 64).
         hidden_dim: Hidden width (CAST: 64).
@@ -99,6 +108,10 @@ class CompatibilityGraphFilter(nn.Module):
             :data:`FILTER_SIGMA_KITTI` = 1.0).
         centering: ``"row"`` (CAST) or ``"centroid"``.
         group_norm: Groups of the unary blocks' GroupNorm (dividing ``hidden_dim``; CAST: 32).
+        unary_bias: Give the unary blocks' Linear a bias (CAST: True). Default False.
+        detach_points: Use the points without their gradient (CAST's model: True). Default False.
+        sigma_as_parameter: Keep ``sigma`` as CAST does, a frozen parameter ``sigma_spat`` created in float32 (it
+            follows the module's dtype conversions and loads from a state dict); default False: a Python float.
 
     Shape:
         - features: (K, feature_dim); target_points, source_points: (K, 3)
@@ -113,26 +126,35 @@ class CompatibilityGraphFilter(nn.Module):
     """
 
     def __init__(self, feature_dim: int = 64, hidden_dim: int = 64, *, num_layers: int = 3, sigma: float,
-                 centering: str = "row", group_norm: int = 32) -> None:
+                 centering: str = "row", group_norm: int = 32, unary_bias: bool = False,
+                 detach_points: bool = False, sigma_as_parameter: bool = False) -> None:
         super().__init__()
         self.feature_dim = check_scalar(feature_dim, "feature_dim", kind=int, min=1)
         self.hidden_dim = check_scalar(hidden_dim, "hidden_dim", kind=int, min=1)
         self.num_layers = check_scalar(num_layers, "num_layers", kind=int, min=0)
         self.sigma = check_scalar(sigma, "sigma", min=0.0, include_min=False)
         self.centering = check_option(centering, "centering", ("row", "centroid"))
+        self.unary_bias = check_bool(unary_bias, "unary_bias")
+        self.detach_points = check_bool(detach_points, "detach_points")
+        self.sigma_as_parameter = check_bool(sigma_as_parameter, "sigma_as_parameter")
         g = check_scalar(group_norm, "group_norm", kind=int, min=1)
         if hidden_dim % g:
             raise ValueError(f"group_norm ({g}) must divide hidden_dim ({hidden_dim})")
         h = self.hidden_dim
         self.input = nn.Linear(self.feature_dim + 6, h)
-        self.unaries = nn.ModuleList([UnaryBlock(h, h, g) for _ in range(self.num_layers)])
+        self.unaries = nn.ModuleList([_unary_block(h, h, g, bias=self.unary_bias) for _ in range(self.num_layers)])
         self.attentions = nn.ModuleList([MultiHeadAttention(h, 1) for _ in range(self.num_layers)])
         self.norms = nn.ModuleList([nn.LayerNorm(h) for _ in range(self.num_layers)])
         self.classifier = nn.Sequential(nn.Linear(h, 32), nn.ReLU(), nn.Linear(32, 32), nn.ReLU(), nn.Linear(32, 1))
+        if self.sigma_as_parameter:
+            self.sigma_spat = nn.Parameter(torch.tensor(self.sigma, dtype=torch.float32), requires_grad=False)
 
     def extra_repr(self) -> str:
+        extra = ", unary_bias=True" if self.unary_bias else ""
+        extra += ", detach_points=True" if self.detach_points else ""
+        extra += ", sigma_as_parameter=True" if self.sigma_as_parameter else ""
         return (f"{self.feature_dim}, {self.hidden_dim}, num_layers={self.num_layers}, sigma={self.sigma}, "
-                f"centering={self.centering!r}")
+                f"centering={self.centering!r}{extra}")
 
     def forward(self, features: Tensor, target_points: Tensor, source_points: Tensor) -> Tensor:
         """Inlier logits of the correspondences ``(target_points[i], source_points[i])``."""
@@ -143,6 +165,8 @@ class CompatibilityGraphFilter(nn.Module):
         k = features.shape[0]
         _check_points(target_points, "target_points", k)
         _check_points(source_points, "source_points", k)
+        if self.detach_points:
+            target_points, source_points = target_points.detach(), source_points.detach()
         if self.centering == "row":
             geo = torch.cat([target_points, source_points], dim=1)
             geo = geo - geo.mean(dim=1, keepdim=True)
@@ -150,7 +174,12 @@ class CompatibilityGraphFilter(nn.Module):
             geo = torch.cat([target_points - target_points.mean(dim=0, keepdim=True),
                              source_points - source_points.mean(dim=0, keepdim=True)], dim=1)
         x = self.input(torch.cat([features, geo.to(features.dtype)], dim=1))
-        beta = length_compatibility(target_points, source_points, self.sigma).to(x.dtype)
+        if self.sigma_as_parameter:
+            with torch.no_grad():
+                diff = torch.cdist(target_points, target_points) - torch.cdist(source_points, source_points)
+                beta = torch.clamp(1.0 - diff**2 / self.sigma_spat**2, min=0.0).to(x.dtype)
+        else:
+            beta = length_compatibility(target_points, source_points, self.sigma).to(x.dtype)
         scale = 1.0 / math.sqrt(self.hidden_dim)
         for unary, att, norm in zip(self.unaries, self.attentions, self.norms):
             x = unary(x)

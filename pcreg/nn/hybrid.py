@@ -11,9 +11,12 @@ stage between the clouds. The ``block`` parameter picks the variant the paper co
 | ``"mamba"`` | Mamba as in ``"hybrid"`` | none (Mamba only) |
 
 ``cross_attention="full"`` is the paper's softmax attention (quadratic in the token count);
-``"linear"`` uses the elu+1 kernel of :class:`~pcreg.nn.attention.LinearAttention`, which makes the whole
-hybrid block linear in the number of tokens. There is no order indicator unless ``order_indicator=True``
-(MT-PCR uses none).
+``"linear"`` uses the elu+1 kernel of :class:`~pcreg.nn.attention.LinearAttention` (normaliser epsilon
+``linear_eps``), which makes the whole hybrid block linear in the number of tokens. There is no order indicator
+unless ``order_indicator=True`` (MT-PCR uses none: its code defines one but never applies it).
+
+MT-PCR's code computes its Mamba stage with ``mamba_layer="post-norm"``, ``mamba_init="default"`` and
+``cell_alignment="world"`` (see :class:`~pcreg.nn.mamba.MambaEncoder`); the defaults are pcreg's.
 """
 
 from __future__ import annotations
@@ -23,8 +26,9 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
+from ..serialization.core import CELL_ALIGNMENTS
 from .attention import GeometricStructureEmbedding, LinearTransformerLayer, RPETransformerLayer, TransformerLayer
-from .mamba import MambaEncoder
+from .mamba import MAMBA_INITS, MAMBA_LAYERS, MambaEncoder
 
 __all__ = ["BLOCKS", "CROSS_ATTENTIONS", "CoarseMatchingBlock", "CoarseMatchingStack"]
 
@@ -60,13 +64,18 @@ class CoarseMatchingBlock(nn.Module):
         num_heads: attention heads.
         block: ``"hybrid"``, ``"geometric"``, ``"transformer"`` or ``"mamba"`` (see the module docstring).
         cross_attention: ``"full"`` or ``"linear"``.
-        order: serialization order of the Mamba stage (``"z"`` in MT-PCR; any of
-            :data:`pcreg.serialization.ORDERS`).
-        grid_size: serialization grid of the Mamba stage (None: fit each cloud's extent into 2**depth cells).
-        depth: serialization depth.
+        order: serialization order of this block's Mamba stage (``"z"`` in MT-PCR; any of
+            :data:`pcreg.serialization.ORDERS`); a stack takes it from its ``orders``.
+        grid_size: serialization grid of the Mamba stage (MT-PCR: 0.02; None: fit each cloud's extent into
+            2**depth cells).
+        depth: serialization depth (None with a grid_size: the smallest that holds the cells, MT-PCR's rule).
         order_indicator: PointMamba's per-order scale and shift (off in MT-PCR).
         dropout: dropout of every stage.
         backend: selective-scan backend of the Mamba stage.
+        mamba_layer: ``"pre-norm"`` or ``"post-norm"`` (MT-PCR's code), see :class:`~pcreg.nn.mamba.MambaEncoder`.
+        mamba_init: ``"rescaled"`` or ``"default"`` (MT-PCR's code).
+        cell_alignment: ``"cloud"`` or ``"world"`` (MT-PCR's code), the serialization grid's alignment.
+        linear_eps: normaliser epsilon of ``cross_attention="linear"`` (pcreg 1e-6, CAST's linear layer 1e-4).
 
     Shape:
         - ref_feats (N, C), src_feats (M, C), ref_points (N, 3), src_points (M, 3)
@@ -84,35 +93,49 @@ class CoarseMatchingBlock(nn.Module):
 
     def __init__(
         self,
-        d_model: int,
-        num_heads: int,
+        d_model: int = 128,
+        num_heads: int = 4,
         *,
         block: str = "hybrid",
         cross_attention: str = "full",
         order: str = "z",
-        grid_size: float | None = None,
-        depth: int = 16,
+        grid_size: float | None = 0.02,
+        depth: int | None = 16,
         order_indicator: bool = False,
         dropout: float = 0.0,
         backend: str = "auto",
+        mamba_layer: str = "pre-norm",
+        mamba_init: str = "rescaled",
+        cell_alignment: str = "cloud",
+        linear_eps: float = 1e-6,
     ) -> None:
         super().__init__()
         self.d_model = d_model
         self.block = _check_choice(block, "block", BLOCKS)
         self.cross_attention = _check_choice(cross_attention, "cross_attention", CROSS_ATTENTIONS)
+        if not isinstance(order, str):
+            raise TypeError(f"order must be one serialization order (a str), got {order!r}; a stack takes a list "
+                            "as orders")
         if block in ("hybrid", "mamba"):
             self.self_stage = MambaEncoder(d_model, num_layers=1, orders=order, grid_size=grid_size, depth=depth,
-                                           order_indicator=order_indicator, dropout=dropout, backend=backend)
-        elif block == "geometric":
-            self.self_stage = RPETransformerLayer(d_model, num_heads, dropout)
+                                           order_indicator=order_indicator, dropout=dropout, backend=backend,
+                                           mamba_layer=mamba_layer, mamba_init=mamba_init,
+                                           cell_alignment=cell_alignment)
         else:
-            self.self_stage = TransformerLayer(d_model, num_heads, dropout)
+            # validated here too, so that a bad value fails whatever the block
+            _check_choice(mamba_layer, "mamba_layer", MAMBA_LAYERS)
+            _check_choice(mamba_init, "mamba_init", MAMBA_INITS)
+            _check_choice(cell_alignment, "cell_alignment", CELL_ALIGNMENTS)
+            if block == "geometric":
+                self.self_stage = RPETransformerLayer(d_model, num_heads, dropout)
+            else:
+                self.self_stage = TransformerLayer(d_model, num_heads, dropout)
         if block == "mamba":
             self.cross_stage = None
         elif cross_attention == "full":
             self.cross_stage = TransformerLayer(d_model, num_heads, dropout)
         else:
-            self.cross_stage = LinearTransformerLayer(d_model, num_heads, dropout)
+            self.cross_stage = LinearTransformerLayer(d_model, num_heads, dropout, eps=linear_eps)
 
     def _self(self, feats: Tensor, points: Tensor, embedding: Tensor | None) -> Tensor:
         if self.block in ("hybrid", "mamba"):
@@ -150,14 +173,18 @@ class CoarseMatchingStack(nn.Module):
         block: the variant, as in :class:`CoarseMatchingBlock`.
         cross_attention: ``"full"`` or ``"linear"``.
         orders: serialization order per block (a string for all, or a list cycled over the blocks).
-        grid_size: serialization grid of the Mamba stages (None: fit each cloud's extent).
-        depth: serialization depth.
+        grid_size: serialization grid of the Mamba stages (MT-PCR: 0.02; None: fit each cloud's extent).
+        depth: serialization depth (None with a grid_size: the smallest that holds the cells, MT-PCR's rule).
         order_indicator: PointMamba's per-order scale and shift (off in MT-PCR).
         sigma_d: distance scale of the geometric embedding (``block="geometric"`` only).
         sigma_a: angle scale of the geometric embedding, degrees.
         angle_k: neighbours used for the triplet angles.
         dropout: dropout of every stage.
         backend: selective-scan backend of the Mamba stages.
+        mamba_layer: ``"pre-norm"`` or ``"post-norm"`` (MT-PCR's code), as in :class:`CoarseMatchingBlock`.
+        mamba_init: ``"rescaled"`` or ``"default"`` (MT-PCR's code).
+        cell_alignment: ``"cloud"`` or ``"world"`` (MT-PCR's code).
+        linear_eps: normaliser epsilon of ``cross_attention="linear"``.
 
     Shape:
         as :class:`CoarseMatchingBlock` (without the embeddings).
@@ -179,15 +206,19 @@ class CoarseMatchingStack(nn.Module):
         num_blocks: int = 3,
         block: str = "hybrid",
         cross_attention: str = "full",
-        orders: str | Sequence[str] = "z",
-        grid_size: float | None = None,
-        depth: int = 16,
+        orders: str | Sequence[str] = ("z", "z", "z"),
+        grid_size: float | None = 0.02,
+        depth: int | None = 16,
         order_indicator: bool = False,
         sigma_d: float = 0.2,
         sigma_a: float = 15.0,
         angle_k: int = 3,
         dropout: float = 0.0,
         backend: str = "auto",
+        mamba_layer: str = "pre-norm",
+        mamba_init: str = "rescaled",
+        cell_alignment: str = "cloud",
+        linear_eps: float = 1e-6,
     ) -> None:
         super().__init__()
         if not isinstance(num_blocks, int) or num_blocks < 1:
@@ -199,7 +230,9 @@ class CoarseMatchingStack(nn.Module):
         self.blocks = nn.ModuleList(
             CoarseMatchingBlock(d_model, num_heads, block=block, cross_attention=cross_attention,
                                 order=order_list[i % len(order_list)], grid_size=grid_size, depth=depth,
-                                order_indicator=order_indicator, dropout=dropout, backend=backend)
+                                order_indicator=order_indicator, dropout=dropout, backend=backend,
+                                mamba_layer=mamba_layer, mamba_init=mamba_init, cell_alignment=cell_alignment,
+                                linear_eps=linear_eps)
             for i in range(num_blocks)
         )
         self.embedding = GeometricStructureEmbedding(d_model, sigma_d, sigma_a, angle_k) if block == "geometric" else None

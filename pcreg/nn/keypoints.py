@@ -23,9 +23,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..validation import check_scalar
+from ..validation import check_bool, check_scalar
 from .attention import _check_tensor, _safe_softmax, _shape
 from .backbone import UnaryBlock
+from .matching import _unary_block
 
 __all__ = ["SIGMA_FLOOR", "KeypointDetector"]
 
@@ -61,11 +62,18 @@ class KeypointDetector(nn.Module):
     head's block on ``(M, embed)`` normalises over all nodes (CAST's ``(1, C, M)`` view). Unary blocks are
     Linear (bias-free) + GroupNorm + LeakyReLU(0.1) (:class:`pcreg.nn.backbone.UnaryBlock`).
 
+    CAST's code: this module is CAST's ``backbone.detector`` and ``backbone.desc_extractor`` together (CAST keeps
+    them inside its backbone and gathers the ``k`` nearest points itself; here the caller passes the indices).
+    Given all ``k`` neighbours (no padding) it computes the same function, except that CAST's sigma head's unary
+    block has a Linear **bias** (its other detector and descriptor blocks are bias-free): ``sigma_bias=True``
+    adds it (parameter ``sigma_unary.linear.bias``).
+
     Args:
         feature_dim: C, the level-1 feature width (CAST: 256).
         embed_dim: Width of the embedding ``E`` (CAST: 64).
         descriptor_dim: Width of the descriptors (CAST: 64).
         group_norm: Groups of every GroupNorm (dividing ``embed_dim`` and ``descriptor_dim``; CAST: 32).
+        sigma_bias: Give the sigma head's unary Linear a bias (CAST: True). Default False.
 
     Shape:
         - nodes: (M, 3); points: (Nd, 3); feats: (Nd, C)
@@ -83,7 +91,7 @@ class KeypointDetector(nn.Module):
     """
 
     def __init__(self, feature_dim: int, *, embed_dim: int = 64, descriptor_dim: int = 64,
-                 group_norm: int = 32) -> None:
+                 group_norm: int = 32, sigma_bias: bool = False) -> None:
         super().__init__()
         self.feature_dim = check_scalar(feature_dim, "feature_dim", kind=int, min=1)
         self.embed_dim = check_scalar(embed_dim, "embed_dim", kind=int, min=1)
@@ -92,16 +100,18 @@ class KeypointDetector(nn.Module):
         if embed_dim % g or descriptor_dim % g:
             raise ValueError(f"group_norm ({g}) must divide embed_dim ({embed_dim}) and descriptor_dim "
                              f"({descriptor_dim})")
+        self.sigma_bias = check_bool(sigma_bias, "sigma_bias")
         c, e, d = self.feature_dim, self.embed_dim, self.descriptor_dim
         self.embed1 = UnaryBlock(c + 4, e, g)
         self.embed2 = UnaryBlock(e, e, g)
-        self.sigma_unary = UnaryBlock(e, e, g)
+        self.sigma_unary = _unary_block(e, e, g, bias=self.sigma_bias)
         self.sigma_linear = nn.Linear(e, 1)
         self.desc1 = UnaryBlock(2 * c + e, d, g)
         self.desc2 = UnaryBlock(d, d, g)
 
     def extra_repr(self) -> str:
-        return f"{self.feature_dim}, embed_dim={self.embed_dim}, descriptor_dim={self.descriptor_dim}"
+        extra = ", sigma_bias=True" if self.sigma_bias else ""
+        return f"{self.feature_dim}, embed_dim={self.embed_dim}, descriptor_dim={self.descriptor_dim}{extra}"
 
     def forward(self, nodes: Tensor, points: Tensor, feats: Tensor,
                 neighbor_indices: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -4,12 +4,25 @@ A KPConv output at query ``q`` is
 
     f_out(q) = 1 / n(q) * sum_{j in N(q)} sum_k h(||(x_j - q) - k_k||) * f(x_j) @ W_k,
 
-with the kernel points ``k_k`` (a fixed disposition in the unit ball scaled by ``radius``), the linear
+with the kernel points ``k_k`` (a disposition in the unit ball scaled by ``radius``), the linear
 influence ``h(d) = max(0, 1 - d / sigma)``, one (C_in, C_out) weight matrix ``W_k`` per kernel point, and
-``n(q)`` the number of non-empty neighbours of ``q`` (at least 1). Neighbourhoods come as a padded (Nq, K)
-int64 index array as returned by :func:`pcreg.ops.radius_neighbors`: the padding value is ``len(supports)``
-(a shadow support whose features are zero). Only neighbour offsets ``x_j - q`` enter, so the result is
-invariant to translations and, the neighbourhoods being sets, to the order of the input points.
+``n(q)`` a neighbour count of ``q`` (at least 1). Neighbourhoods come as a padded (Nq, K) int64 index array
+as returned by :func:`pcreg.ops.radius_neighbors`: the padding value is ``len(supports)`` (a shadow support
+whose features are zero). Only neighbour offsets ``x_j - q`` enter, so the result is invariant to
+translations and, the neighbourhoods being sets, to the order of the input points.
+
+Options that select the authors' code (the KPConv of GeoTransformer / CAST / MT-PCR, ``models/kpconv``),
+each with pcreg's behaviour as default:
+
+- ``neighbor_count="positive"``: ``n(q)`` counts the neighbours whose input feature row sums to > 0
+  (default ``"valid"``: the non-padding neighbours);
+- ``distance="direct"``: ``||(x_j - q) - k_k||`` from the differences (default ``"expanded"``: from
+  ``|o|^2 - 2 o.k + |k|^2``, the same function with other rounding);
+- ``init="torch"``: ``kaiming_uniform_(a=sqrt(5))`` on the (P, C_in, C_out) weights and a uniform bias
+  (default ``"fan_in"``: uniform with bound ``sqrt(3 / C_in)``, zero bias);
+- ``kernel_disposition="random"``: the shipped disposition turned by a random angle about z and moved by
+  N(0, 0.01) noise, drawn per layer (default ``"fixed"``: the shipped disposition as is);
+- ``bias=True``: a learned (C_out,) bias.
 """
 
 from __future__ import annotations
@@ -23,10 +36,14 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["KPConv", "kernel_influence", "kernel_point_conv", "load_kernel_points"]
+__all__ = ["KPConv", "kernel_influence", "kernel_point_conv", "load_kernel_points", "random_kernel_points"]
 
 _KERNEL_FILES = {15: "kernel_points_15.txt"}
 _COUNT_MODES = ("valid", "positive")
+_DISTANCE_MODES = ("expanded", "direct")
+_INIT_MODES = ("fan_in", "torch")
+_DISPOSITIONS = ("fixed", "random")
+_KERNEL_NOISE = 0.01  # std of the kernel-point jitter, in units of the radius (the authors' load_kernels)
 
 
 @lru_cache(maxsize=None)
@@ -72,6 +89,52 @@ def load_kernel_points(kernel_size: int = 15, radius: float = 1.0) -> np.ndarray
         raise TypeError(f"kernel_size must be an int, got {type(kernel_size).__name__}")
     r = _positive(radius, "radius")
     return _kernel_points_array(int(kernel_size)) * r
+
+
+def random_kernel_points(kernel_size: int = 15, radius: float = 1.0, *,
+                         generator: torch.Generator | None = None) -> Tensor:
+    """A randomly placed kernel: the shipped disposition turned about z and jittered, scaled by ``radius``.
+
+    The recipe of the authors' KPConv (``kernel_disposition="random"``): an angle ``theta ~ U[0, 2 pi)``, then
+    independent N(0, 0.01) noise on every coordinate of the unit-ball disposition (the centre point too),
+    then the scaling by ``radius`` and the rotation by ``theta`` about the z axis:
+    ``k = Rz(theta) (k_unit + 0.01 n) * radius``. The base disposition is pcreg's
+    (:func:`load_kernel_points`), not the authors' file, so a drawn kernel follows the same law but is not
+    the authors' draw; a checkpoint carries each layer's kernel points.
+
+    Args:
+        kernel_size: number of kernel points; 15 is shipped.
+        radius: the convolution radius, > 0.
+        generator: a CPU torch generator to draw from; None uses torch's global CPU generator (so
+            ``torch.manual_seed`` makes the draw reproducible).
+
+    Returns:
+        A (kernel_size, 3) float32 tensor on the CPU.
+
+    Shape:
+        - output: (kernel_size, 3)
+
+    Raises:
+        ValueError: unknown ``kernel_size`` or non-positive ``radius``.
+
+    Examples:
+        >>> import torch
+        >>> from pcreg.nn.kpconv import random_kernel_points
+        >>> a = random_kernel_points(15, 0.3, generator=torch.Generator().manual_seed(0))
+        >>> b = random_kernel_points(15, 0.3, generator=torch.Generator().manual_seed(0))
+        >>> tuple(a.shape), a.dtype, bool(torch.equal(a, b)), float(a[0].norm()) < 0.05
+        ((15, 3), torch.float32, True, True)
+    """
+    base = torch.from_numpy(load_kernel_points(kernel_size, 1.0))
+    r = _positive(radius, "radius")
+    theta = torch.rand((), dtype=torch.float64, device="cpu", generator=generator) * (2.0 * math.pi)
+    noise = torch.randn(base.shape, dtype=torch.float64, device="cpu", generator=generator)
+    kp = (base + _KERNEL_NOISE * noise) * r
+    c, s = torch.cos(theta), torch.sin(theta)
+    x, y = kp[:, 0].clone(), kp[:, 1].clone()
+    kp[:, 0] = c * x - s * y
+    kp[:, 1] = s * x + c * y
+    return kp.float()
 
 
 def _positive(value: float, name: str) -> float:
@@ -130,7 +193,7 @@ def _check_inputs(features: Tensor, query_points: Tensor, support_points: Tensor
 
 
 def _influence(query_points: Tensor, support_points: Tensor, neighbors: Tensor, kernel_points: Tensor,
-               sigma: float) -> Tensor:
+               sigma: float, distance: str = "expanded") -> Tensor:
     needs_grad = torch.is_grad_enabled() and any(
         t.requires_grad for t in (query_points, support_points, kernel_points))
     with torch.set_grad_enabled(needs_grad):
@@ -140,7 +203,11 @@ def _influence(query_points: Tensor, support_points: Tensor, neighbors: Tensor, 
         safe = torch.where(valid, nbrs, torch.zeros_like(nbrs))
         offsets = (support_points[safe] - query_points[:, None, :]).to(dtype)  # (Nq, K, 3)
         kp = kernel_points.to(dtype)
-        d2 = (offsets * offsets).sum(-1, keepdim=True) - 2.0 * (offsets @ kp.T) + (kp * kp).sum(-1)
+        if distance == "direct":  # (Nq, K, P, 3) differences, as the authors' code
+            diff = offsets[:, :, None, :] - kp
+            d2 = (diff * diff).sum(-1)
+        else:
+            d2 = (offsets * offsets).sum(-1, keepdim=True) - 2.0 * (offsets @ kp.T) + (kp * kp).sum(-1)
         if needs_grad:  # sqrt has an infinite derivative at 0 (a neighbour on a kernel point): keep it out
             pos = d2 > 0
             dist = torch.where(pos, torch.sqrt(torch.where(pos, d2, torch.ones_like(d2))), torch.zeros_like(d2))
@@ -151,16 +218,17 @@ def _influence(query_points: Tensor, support_points: Tensor, neighbors: Tensor, 
 
 
 def kernel_influence(query_points: Tensor, support_points: Tensor, neighbors: Tensor, kernel_points: Tensor,
-                     sigma: float) -> Tensor:
+                     sigma: float, *, distance: str = "expanded") -> Tensor:
     """The linear influence ``h(||(x_j - q) - k_p||)`` of every kernel point on every neighbour.
 
     It depends on the geometry only, so convolutions sharing queries, supports, neighbourhoods, kernel and
     ``sigma`` (the two residual blocks of a backbone level) can compute it once and pass it to
-    :func:`kernel_point_conv`. Squared distances use ``|o|^2 - 2 o.k + |k|^2`` (one small matrix product
-    instead of a (Nq, K, P, 3) difference tensor; in float32 the cancellation moves an influence by at most
-    about 5e-4, only for a neighbour lying on a shell kernel point). Padding slots get influence 0. It is
-    differentiable with respect to points that require grad (finite at coincident points), else computed
-    without building a graph.
+    :func:`kernel_point_conv`. With ``distance="expanded"`` (default) squared distances use
+    ``|o|^2 - 2 o.k + |k|^2`` (one small matrix product instead of a (Nq, K, P, 3) difference tensor; in
+    float32 the cancellation moves an influence by at most about 5e-4, only for a neighbour lying on a
+    kernel point); ``"direct"`` sums the squared differences ``o - k`` as the authors' code does (more
+    memory, the authors' rounding). Padding slots get influence 0. It is differentiable with respect to
+    points that require grad (finite at coincident points), else computed without building a graph.
 
     Args:
         query_points: (Nq, 3) output positions.
@@ -168,6 +236,7 @@ def kernel_influence(query_points: Tensor, support_points: Tensor, neighbors: Te
         neighbors: (Nq, K) int64 indices into the supports, padded with ``Ns``.
         kernel_points: (P, 3) kernel points, already scaled by the radius.
         sigma: influence distance of each kernel point, > 0.
+        distance: ``"expanded"`` (default) or ``"direct"`` (the authors' code), see above.
 
     Returns:
         (Nq, K, P) influences in [0, 1], in the dtype of ``kernel_points`` promoted with the points'.
@@ -185,8 +254,15 @@ def kernel_influence(query_points: Tensor, support_points: Tensor, neighbors: Te
         tensor([1.0000, 0.5000, 0.0000])
     """
     s = _positive(sigma, "sigma")
+    _check_mode(distance, "distance", _DISTANCE_MODES)
     _check_geometry(query_points, support_points, neighbors, kernel_points)
-    return _influence(query_points, support_points, neighbors, kernel_points, s)
+    return _influence(query_points, support_points, neighbors, kernel_points, s, distance)
+
+
+def _check_mode(value: str, name: str, modes: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in modes:
+        raise ValueError(f"{name} must be one of {modes}, got {value!r}")
+    return value
 
 
 def kernel_point_conv(
@@ -200,6 +276,7 @@ def kernel_point_conv(
     *,
     neighbor_count: Literal["valid", "positive"] = "valid",
     influence: Tensor | None = None,
+    distance: Literal["expanded", "direct"] = "expanded",
 ) -> Tensor:
     """Functional rigid KPConv (see the module docstring for the formula).
 
@@ -212,11 +289,13 @@ def kernel_point_conv(
         weights: (P, C_in, C_out) kernel weights.
         sigma: influence distance of each kernel point, > 0.
         neighbor_count: how ``n(q)`` is counted: ``"valid"`` (default) counts the non-padding neighbours;
-            ``"positive"`` counts neighbours whose feature row sums to a positive value, the proxy used
-            by the GeoTransformer/CAST code (identical to ``"valid"`` for positive features, e.g. the
-            all-ones input; use it only to reproduce upstream numbers).
+            ``"positive"`` counts neighbours whose feature row sums to a value > 0, clamped to at least 1,
+            the rule of the GeoTransformer / CAST / MT-PCR code (identical to ``"valid"`` for positive
+            features, e.g. the all-ones input; it differs after a LeakyReLU, where rows can sum to <= 0).
         influence: the (Nq, K, P) result of :func:`kernel_influence` for these points, neighbours, kernel
             and ``sigma``, to reuse it across convolutions with the same geometry; None computes it.
+        distance: how :func:`kernel_influence` computes distances when ``influence`` is None:
+            ``"expanded"`` (default) or ``"direct"`` (the authors' code).
 
     Returns:
         (Nq, C_out) features, in the dtype of ``features``.
@@ -243,13 +322,13 @@ def kernel_point_conv(
         torch.Size([2, 4])
     """
     s = _positive(sigma, "sigma")
-    if neighbor_count not in _COUNT_MODES:
-        raise ValueError(f"neighbor_count must be one of {_COUNT_MODES}, got {neighbor_count!r}")
+    _check_mode(neighbor_count, "neighbor_count", _COUNT_MODES)
+    _check_mode(distance, "distance", _DISTANCE_MODES)
     _check_inputs(features, query_points, support_points, neighbors, kernel_points, weights)
     nq, k = neighbors.shape
     p = kernel_points.shape[0]
     if influence is None:
-        influence = _influence(query_points, support_points, neighbors, kernel_points, s)
+        influence = _influence(query_points, support_points, neighbors, kernel_points, s, distance)
     elif not isinstance(influence, Tensor) or tuple(influence.shape) != (nq, k, p):
         got = tuple(influence.shape) if isinstance(influence, Tensor) else type(influence).__name__
         raise ValueError(f"influence must have shape (Nq, K, P) = {(nq, k, p)} (from kernel_influence with the "
@@ -276,12 +355,24 @@ class KPConv(nn.Module):
         kernel_size: number of kernel points (15 is shipped).
         radius: neighbourhood radius; the unit-ball kernel disposition is scaled by it.
         sigma: influence distance of each kernel point.
-        bias: add a learned (C_out,) bias (default False, as the backbone follows it with a GroupNorm).
-        neighbor_count: see :func:`kernel_point_conv`.
+        bias: add a learned (C_out,) bias (default False, as the backbone follows it with a GroupNorm; the
+            authors' code has one).
+        neighbor_count: ``"valid"`` (default) or ``"positive"`` (the authors' code); see
+            :func:`kernel_point_conv`.
+        init: weight initialisation: ``"fan_in"`` (default): uniform in ``+-sqrt(3 / C_in)``, zero bias;
+            ``"torch"`` (the authors' code): ``torch.nn.init.kaiming_uniform_(a=sqrt(5))`` on the
+            (P, C_in, C_out) tensor, whose fan-in torch takes as ``C_in * C_out`` (bound
+            ``1 / sqrt(C_in * C_out)``), and a bias uniform in the same bound.
+        distance: ``"expanded"`` (default) or ``"direct"`` (the authors' code); see :func:`kernel_influence`.
+        kernel_disposition: ``"fixed"`` (default): the shipped disposition (:func:`load_kernel_points`);
+            ``"random"`` (the authors' code): a draw of :func:`random_kernel_points` from torch's global
+            generator, made after the weights are initialised, one per layer.
 
     Attributes:
         weights: (kernel_size, C_in, C_out) parameter.
-        kernel_points: (kernel_size, 3) float32 buffer (the scaled disposition).
+        kernel_points: (kernel_size, 3) float32 buffer (the scaled disposition), in the state dict under
+            this name with either disposition, so a checkpoint carries it (it is the authors'
+            non-trainable ``kernel_points`` parameter).
 
     Shape:
         - Input: features (Ns, C_in), query_points (Nq, 3), support_points (Ns, 3), neighbors (Nq, K)
@@ -299,13 +390,19 @@ class KPConv(nn.Module):
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 15, *, radius: float,
-                 sigma: float, bias: bool = False, neighbor_count: Literal["valid", "positive"] = "valid") -> None:
+                 sigma: float, bias: bool = False, neighbor_count: Literal["valid", "positive"] = "valid",
+                 init: Literal["fan_in", "torch"] = "fan_in", distance: Literal["expanded", "direct"] = "expanded",
+                 kernel_disposition: Literal["fixed", "random"] = "fixed") -> None:
         super().__init__()
         for name, v in (("in_channels", in_channels), ("out_channels", out_channels)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
-        if neighbor_count not in _COUNT_MODES:
-            raise ValueError(f"neighbor_count must be one of {_COUNT_MODES}, got {neighbor_count!r}")
+        if not isinstance(bias, (bool, np.bool_)):
+            raise TypeError(f"bias must be True or False, got {bias!r}")
+        _check_mode(neighbor_count, "neighbor_count", _COUNT_MODES)
+        self.init = _check_mode(init, "init", _INIT_MODES)
+        self.distance = _check_mode(distance, "distance", _DISTANCE_MODES)
+        self.kernel_disposition = _check_mode(kernel_disposition, "kernel_disposition", _DISPOSITIONS)
         self.in_channels = in_channels
         self.out_channels = out_channels
         self.kernel_size = kernel_size
@@ -317,9 +414,18 @@ class KPConv(nn.Module):
         self.weights = nn.Parameter(torch.empty(kernel_size, in_channels, out_channels))
         self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
         self.reset_parameters()
+        if self.kernel_disposition == "random":  # drawn after the weights, in the authors' order
+            with torch.no_grad():
+                self.kernel_points.copy_(random_kernel_points(kernel_size, self.radius))
 
     def reset_parameters(self) -> None:
-        """Kaiming-uniform weights with the fan-in of one kernel point (C_in); zero bias."""
+        """Initialise the weights (and bias) by the rule of ``init`` (see the class docstring)."""
+        if self.init == "torch":
+            nn.init.kaiming_uniform_(self.weights, a=math.sqrt(5.0))
+            if self.bias is not None:
+                bound = 1.0 / math.sqrt(self.in_channels * self.out_channels)
+                nn.init.uniform_(self.bias, -bound, bound)
+            return
         bound = 1.0 / math.sqrt(self.in_channels)
         nn.init.uniform_(self.weights, -math.sqrt(3.0) * bound, math.sqrt(3.0) * bound)
         if self.bias is not None:
@@ -327,16 +433,27 @@ class KPConv(nn.Module):
 
     def influence(self, query_points: Tensor, support_points: Tensor, neighbors: Tensor) -> Tensor:
         """This layer's (Nq, K, P) kernel influence (see :func:`kernel_influence`), to share with a layer of the
-        same ``kernel_size``, ``radius`` and ``sigma`` on the same neighbourhoods."""
-        return kernel_influence(query_points, support_points, neighbors, self.kernel_points, self.sigma)
+        same ``kernel_points``, ``sigma`` and ``distance`` on the same neighbourhoods (:meth:`same_influence`)."""
+        return kernel_influence(query_points, support_points, neighbors, self.kernel_points, self.sigma,
+                                distance=self.distance)
+
+    def same_influence(self, other: KPConv) -> bool:
+        """Whether ``other`` computes the same kernel influence as this layer on any neighbourhoods."""
+        return (self.sigma == other.sigma and self.distance == other.distance
+                and self.kernel_points.shape == other.kernel_points.shape
+                and bool(torch.equal(self.kernel_points, other.kernel_points)))
 
     def forward(self, features: Tensor, query_points: Tensor, support_points: Tensor, neighbors: Tensor,
                 influence: Tensor | None = None) -> Tensor:
         """Convolve ``features`` (on the supports) onto the queries; see :func:`kernel_point_conv`."""
         out = kernel_point_conv(features, query_points, support_points, neighbors, self.kernel_points, self.weights,
-                                self.sigma, neighbor_count=self.neighbor_count, influence=influence)
+                                self.sigma, neighbor_count=self.neighbor_count, influence=influence,
+                                distance=self.distance)
         return out if self.bias is None else out + self.bias
 
     def extra_repr(self) -> str:
+        extra = "".join(f", {name}={getattr(self, name)!r}" for name, default in
+                        (("neighbor_count", "valid"), ("init", "fan_in"), ("distance", "expanded"),
+                         ("kernel_disposition", "fixed")) if getattr(self, name) != default)
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, radius={self.radius:g}, "
-                f"sigma={self.sigma:g}, bias={self.bias is not None}")
+                f"sigma={self.sigma:g}, bias={self.bias is not None}{extra}")

@@ -9,6 +9,11 @@ self-attention: at every layer it serializes the superpoints along a space-filli
 curve order, and scatters the result back to the input order.
 
 The scan itself is :func:`pcreg.nn.scan.selective_scan`; ``backend`` is passed through to it.
+
+MT-PCR's code builds its layer differently; :class:`MambaEncoder` computes it with ``mamba_layer="post-norm"``
+(``LN(x + Linear(Mamba(x)))``, then a post-norm feed-forward) and initialises it as its code does with
+``mamba_init="default"``. The mixer itself is the same in both (MT-PCR's ``models/mamba/vanilla_mamba.py`` is
+mamba-ssm's ``Mamba``: same shapes, same forward).
 """
 
 from __future__ import annotations
@@ -24,7 +29,24 @@ from torch import Tensor, nn
 from ..serialization import ORDERS, serialize
 from ..validation import check_bool, check_option
 
-__all__ = ["MambaMixer", "MambaBlock", "MambaEncoder", "init_mamba_weights"]
+__all__ = ["MambaMixer", "MambaBlock", "MambaEncoder", "init_mamba_weights", "MAMBA_LAYERS", "MAMBA_INITS"]
+
+MAMBA_LAYERS = ("pre-norm", "post-norm")
+"""Accepted ``mamba_layer`` of :class:`MambaEncoder` (and ``layout`` of :class:`MambaBlock`).
+
+- ``"pre-norm"`` (pcreg): ``x + Mamba(LN(x))``, then ``x + FFN(LN(x))``.
+- ``"post-norm"`` (MT-PCR's ``RPEMambaLayer``): ``LN(x + Linear(Mamba(x)))`` (the Linear has a bias), then
+  ``LN(x + FFN(x))`` (its ``AttentionOutput``).
+"""
+
+MAMBA_INITS = ("rescaled", "default")
+"""Accepted ``mamba_init`` of :class:`MambaEncoder`.
+
+- ``"rescaled"`` (pcreg): :func:`init_mamba_weights` after construction (zero Linear biases, GPT-2 rescaled
+  residual projections).
+- ``"default"`` (MT-PCR's code): what mamba-ssm's ``Mamba`` and torch's layers do at construction, drawn in the
+  order MT-PCR's layer builds them (see :meth:`MambaMixer.reset_parameters`).
+"""
 
 
 def _selective_scan(*args: Any, **kwargs: Any) -> Tensor:
@@ -108,6 +130,7 @@ class MambaMixer(nn.Module):
             raise ValueError(f"dt_init must be one of 'random', 'constant'; got {dt_init!r}")
         if not 0 < dt_min <= dt_max:
             raise ValueError(f"need 0 < dt_min <= dt_max, got dt_min={dt_min!r}, dt_max={dt_max!r}")
+        self._dt_init = (float(dt_min), float(dt_max), dt_init, float(dt_scale), float(dt_init_floor))
         from .scan import BACKENDS
 
         self.backend = check_option(backend, "backend", BACKENDS)
@@ -144,6 +167,43 @@ class MambaMixer(nn.Module):
         self.A_log._no_weight_decay = True
         self.D = nn.Parameter(torch.ones(self.d_inner, dtype=torch.float32))
         self.D._no_weight_decay = True
+
+    @torch.no_grad()
+    def reset_parameters(self) -> None:
+        """Re-initialise every parameter exactly as mamba-ssm's ``Mamba.__init__`` does, in its order.
+
+        torch's default init of ``in_proj``, ``conv1d``, ``x_proj``, ``dt_proj`` (in that order), then
+        ``dt_proj.weight ~ U(-s, s)`` (or ``s``), then the Δ bias ``softplus^-1(dt)`` with ``dt`` log-uniform in
+        ``[dt_min, dt_max]`` drawn in float32, then ``out_proj``'s default init; ``A_log = log(1..N)``, ``D = 1``.
+        From the same random state it draws the same numbers as ``Mamba(d_model, ...)`` of mamba-ssm (and of
+        MT-PCR's copy). The constructor keeps its own (float64) draw of the Δ bias, so calling this changes the
+        values; :class:`MambaEncoder` calls it for ``mamba_init="default"``.
+
+        Examples:
+            >>> import torch
+            >>> m = MambaMixer(16, d_state=4)
+            >>> m.reset_parameters()
+            >>> bool(torch.equal(m.A_log, torch.log(torch.arange(1.0, 5.0)).repeat(32, 1)))
+            True
+        """
+        dt_min, dt_max, dt_init, dt_scale, dt_floor = self._dt_init
+        self.in_proj.reset_parameters()
+        self.conv1d.reset_parameters()
+        self.x_proj.reset_parameters()
+        self.dt_proj.reset_parameters()
+        s = self.dt_rank**-0.5 * dt_scale
+        if dt_init == "constant":
+            nn.init.constant_(self.dt_proj.weight, s)
+        else:
+            nn.init.uniform_(self.dt_proj.weight, -s, s)
+        u = torch.rand(self.d_inner, device=self.dt_proj.bias.device)  # float32, as mamba-ssm
+        dt = torch.exp(u * (math.log(dt_max) - math.log(dt_min)) + math.log(dt_min)).clamp(min=dt_floor)
+        self.dt_proj.bias.copy_(dt + torch.log(-torch.expm1(-dt)))
+        self.dt_proj.bias._no_reinit = True
+        a = torch.arange(1, self.d_state + 1, dtype=torch.float32, device=self.A_log.device).repeat(self.d_inner, 1)
+        self.A_log.copy_(torch.log(a))
+        self.D.fill_(1.0)
+        self.out_proj.reset_parameters()
 
     def forward(self, x: Tensor) -> Tensor:
         if not isinstance(x, Tensor):
@@ -271,16 +331,19 @@ def _make_norm(norm: str, d_model: int, eps: float) -> nn.Module:
 
 
 class MambaBlock(nn.Module):
-    """Pre-norm residual Mamba block: ``x + drop_path(mixer(norm(x)))``.
+    """Residual Mamba block: pre-norm ``x + drop_path(mixer(norm(x)))`` or post-norm ``norm(x + proj(mixer(x)))``.
 
-    With ``F' = norm(F)``: ``F1 = SiLU(DWConv(Linear(F')))``, ``F2 = SiLU(Linear(F'))``,
-    ``F = Linear(SSM(F1) * F2) + F``. Drop path (stochastic depth) is the identity in eval mode.
+    Pre-norm (default), with ``F' = norm(F)``: ``F1 = SiLU(DWConv(Linear(F')))``, ``F2 = SiLU(Linear(F'))``,
+    ``F = Linear(SSM(F1) * F2) + F``. Post-norm (``layout="post-norm"``, MT-PCR's ``RPEMambaLayer`` without its
+    feed-forward): ``norm(x + drop_path(proj(mixer(x))))`` with ``proj`` a ``Linear(d_model, d_model)`` with bias.
+    Drop path (stochastic depth) is the identity in eval mode.
 
     Args:
         d_model: token width.
         norm: ``"layernorm"`` or ``"rmsnorm"``.
         drop_path: probability of dropping the residual branch per sample while training.
         norm_eps: epsilon of the norm.
+        layout: ``"pre-norm"`` or ``"post-norm"`` (see :data:`MAMBA_LAYERS`).
         **mixer_kwargs: passed to :class:`MambaMixer` (``d_state``, ``d_conv``, ``expand``, ``backend``, ...).
 
     Shape:
@@ -293,31 +356,55 @@ class MambaBlock(nn.Module):
         >>> block = MambaBlock(16, d_state=4).eval()
         >>> block(torch.randn(1, 7, 16)).shape
         torch.Size([1, 7, 16])
+        >>> sorted(n for n, _ in MambaBlock(16, d_state=4, layout="post-norm").named_children())
+        ['drop_path', 'mixer', 'norm', 'proj']
     """
 
     def __init__(
-        self, d_model: int, norm: str = "layernorm", drop_path: float = 0.0, norm_eps: float = 1e-5, **mixer_kwargs: Any
+        self,
+        d_model: int,
+        norm: str = "layernorm",
+        drop_path: float = 0.0,
+        norm_eps: float = 1e-5,
+        layout: str = "pre-norm",
+        **mixer_kwargs: Any,
     ) -> None:
         super().__init__()
-        self.norm = _make_norm(norm, _check_positive_int(d_model, "d_model"), norm_eps)
-        self.mixer = MambaMixer(d_model, **mixer_kwargs)
+        d_model = _check_positive_int(d_model, "d_model")
+        self.layout = check_option(layout, "layout", MAMBA_LAYERS)
+        if self.layout == "pre-norm":
+            self.norm = _make_norm(norm, d_model, norm_eps)
+            self.mixer = MambaMixer(d_model, **mixer_kwargs)
+        else:  # construction order of MT-PCR's layer: mixer, linear, norm
+            self.mixer = MambaMixer(d_model, **mixer_kwargs)
+            self.proj = nn.Linear(d_model, d_model)
+            self.norm = _make_norm(norm, d_model, norm_eps)
         self.drop_path = _DropPath(drop_path)
 
     def forward(self, x: Tensor) -> Tensor:
+        if self.layout == "post-norm":
+            return self.norm(x + self.drop_path(self.proj(self.mixer(x))))
         return x + self.drop_path(self.mixer(self.norm(x)))
 
 
 class _FeedForward(nn.Module):
-    """Pre-norm residual feed-forward: ``x + dropout(fc2(dropout(relu(fc1(norm(x))))))``."""
+    """Residual feed-forward, pre-norm ``x + dropout(fc2(dropout(relu(fc1(norm(x))))))`` or post-norm.
 
-    def __init__(self, d_model: int, hidden: int, dropout: float, norm: str, eps: float) -> None:
+    Post-norm is MT-PCR's ``AttentionOutput``: ``norm(x + dropout(fc2(relu(fc1(x)))))`` (no dropout inside).
+    """
+
+    def __init__(self, d_model: int, hidden: int, dropout: float, norm: str, eps: float, post_norm: bool = False
+                 ) -> None:
         super().__init__()
+        self.post_norm = post_norm
         self.norm = _make_norm(norm, d_model, eps)
         self.fc1 = nn.Linear(d_model, hidden)
         self.fc2 = nn.Linear(hidden, d_model)
         self.dropout = nn.Dropout(dropout)
 
     def forward(self, x: Tensor) -> Tensor:
+        if self.post_norm:
+            return self.norm(x + self.dropout(self.fc2(F.relu(self.fc1(x)))))
         return x + self.dropout(self.fc2(self.dropout(F.relu(self.fc1(self.norm(x))))))
 
 
@@ -340,11 +427,19 @@ class MambaEncoder(nn.Module):
     For layer ``i`` the points are serialized along ``orders[i]`` (orders cycle over the layers), the
     features are gathered into curve order, each cloud is run as its own sequence (clouds never mix; a
     packed batch is right-padded, which is exact because the mixer is causal), a :class:`MambaBlock` and a
-    residual feed-forward ``x + FFN(norm(x))`` are applied, and the result is scattered back to the input
-    order. Permutations are computed once per distinct order per forward, from ``points.detach()``, for each
-    cloud on its own (so a packed batch equals running the clouds one by one).
+    residual feed-forward are applied, and the result is scattered back to the input order. Permutations are
+    computed once per distinct order per forward, from ``points.detach()``, for each cloud on its own (so a
+    packed batch equals running the clouds one by one).
     With ``order_indicator`` each distinct order has a learnable per-channel affine ``x * γ + β``
     (``γ ~ N(1, 0.02)``, ``β ~ N(0, 0.02)``, PointMamba) applied to the tokens before its layer's block.
+
+    The layer is ``mamba_layer="pre-norm"`` (pcreg: ``x + dropout(Mamba(LN(x)))``, then
+    ``x + FFN(LN(x))``) or ``"post-norm"`` (MT-PCR's code: ``LN(x + dropout(Linear(Mamba(x))))``, then
+    ``LN(x + dropout(FFN(x)))``), with ``FFN = Linear(C, ffn_ratio * C), ReLU, Linear(ffn_ratio * C, C)``.
+    MT-PCR's coarse module uses one post-norm layer per block, ``ffn_ratio=2``, LayerNorm eps 1e-5, the
+    default mixer (``d_state=16, d_conv=4, expand=2``, ``dt_rank = ceil(C / 16)``), ``mamba_init="default"``,
+    ``cell_alignment="world"``, ``grid_size=0.02`` and ``orders="z"`` (its adaptive depth is ``depth=None``;
+    for ``"z"`` any depth that holds the cells gives the same codes).
 
     Because serialization depends only on the point coordinates (stable ties), the encoder is
     equivariant to permutations of the input points with distinct grid cells.
@@ -353,7 +448,7 @@ class MambaEncoder(nn.Module):
         d_model: feature width C.
         num_layers: number of (Mamba block + feed-forward) layers.
         orders: a serialization order from :data:`pcreg.serialization.ORDERS`, or a list cycled over layers.
-        grid_size: serializer cell size (None: fit each cloud into ``2**depth`` cells per axis).
+        grid_size: serializer cell size (MT-PCR: 0.02; None fits each cloud into ``2**depth`` cells per axis).
         depth: serializer curve depth (None with a ``grid_size`` picks the smallest that fits).
         order_indicator: add the per-order affine indicator.
         ffn_ratio: hidden width of the feed-forward as a multiple of ``d_model``; 0 or None disables it.
@@ -362,6 +457,13 @@ class MambaEncoder(nn.Module):
         norm: ``"layernorm"`` or ``"rmsnorm"``.
         final_norm: apply a norm after the last layer.
         backend: selective-scan backend.
+        mamba_layer: ``"pre-norm"`` or ``"post-norm"`` (MT-PCR's code), see :data:`MAMBA_LAYERS`.
+        mamba_init: ``"rescaled"`` or ``"default"`` (MT-PCR's code), see :data:`MAMBA_INITS`. With
+            ``"default"`` the random draws are those of MT-PCR's layer constructed from the same random state:
+            the encoder rewinds torch's CPU generator to its state on entry and re-initialises each layer in
+            that order (mixer, then the post-norm Linear, then the feed-forward), so only those draws are
+            consumed.
+        cell_alignment: ``"cloud"`` or ``"world"`` (MT-PCR's grid), see :func:`pcreg.serialization.quantize`.
         **mixer_kwargs: passed to :class:`MambaMixer` (``d_state``, ``d_conv``, ``expand``, ...).
 
     Shape:
@@ -379,14 +481,18 @@ class MambaEncoder(nn.Module):
         torch.Size([30, 16])
         >>> enc(feats, pts, lengths=[12, 18]).shape  # two clouds packed
         torch.Size([30, 16])
+        >>> mtpcr = MambaEncoder(16, num_layers=1, mamba_layer="post-norm", mamba_init="default",
+        ...                      cell_alignment="world").eval()
+        >>> mtpcr(feats, pts).shape
+        torch.Size([30, 16])
     """
 
     def __init__(
         self,
-        d_model: int,
+        d_model: int = 128,
         num_layers: int = 3,
-        orders: str | Sequence[str] = "z",
-        grid_size: float | None = None,
+        orders: str | Sequence[str] = ("z", "z", "z"),
+        grid_size: float | None = 0.02,
         depth: int | None = 16,
         order_indicator: bool = False,
         ffn_ratio: float | None = 2,
@@ -395,6 +501,9 @@ class MambaEncoder(nn.Module):
         norm: str = "layernorm",
         final_norm: bool = False,
         backend: str = "auto",
+        mamba_layer: str = "pre-norm",
+        mamba_init: str = "rescaled",
+        cell_alignment: str = "cloud",
         **mixer_kwargs: Any,
     ) -> None:
         super().__init__()
@@ -404,10 +513,20 @@ class MambaEncoder(nn.Module):
         self.distinct_orders = tuple(dict.fromkeys(self.orders))
         self.grid_size = grid_size
         self.depth = depth
+        self.mamba_layer = check_option(mamba_layer, "mamba_layer", MAMBA_LAYERS)
+        self.mamba_init = check_option(mamba_init, "mamba_init", MAMBA_INITS)
+        from ..serialization.core import CELL_ALIGNMENTS
+
+        self.cell_alignment = check_option(cell_alignment, "cell_alignment", CELL_ALIGNMENTS)
+        if self.cell_alignment == "world" and grid_size is None:
+            raise ValueError("cell_alignment='world' needs a grid_size (MT-PCR: 0.02); got grid_size=None")
         if not 0.0 <= dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {dropout!r}")
+        post = self.mamba_layer == "post-norm"
+        rng_state = torch.random.get_rng_state() if self.mamba_init == "default" else None
         self.blocks = nn.ModuleList(
-            MambaBlock(d_model, norm=norm, drop_path=drop_path, backend=backend, **mixer_kwargs)
+            MambaBlock(d_model, norm=norm, drop_path=drop_path, layout=self.mamba_layer, backend=backend,
+                       **mixer_kwargs)
             for _ in range(self.num_layers)
         )
         self.mixer_dropout = nn.Dropout(dropout)
@@ -416,13 +535,17 @@ class MambaEncoder(nn.Module):
                 raise ValueError(f"ffn_ratio must be >= 0 (0 or None disables the feed-forward), got {ffn_ratio!r}")
             hidden = max(1, round(ffn_ratio * d_model))
             self.ffns = nn.ModuleList(
-                _FeedForward(d_model, hidden, dropout, norm, 1e-5) for _ in range(self.num_layers)
+                _FeedForward(d_model, hidden, dropout, norm, 1e-5, post_norm=post) for _ in range(self.num_layers)
             )
         else:
             self.ffns = None
         order_indicator = check_bool(order_indicator, "order_indicator")
         self.final_norm = _make_norm(norm, d_model, 1e-5) if check_bool(final_norm, "final_norm") else None
-        init_mamba_weights(self, self.num_layers, n_residuals_per_layer=2 if self.ffns is not None else 1)
+        if rng_state is None:
+            init_mamba_weights(self, self.num_layers, n_residuals_per_layer=2 if self.ffns is not None else 1)
+        else:
+            torch.random.set_rng_state(rng_state)
+            self._reset_like_mtpcr()
         if order_indicator:
             k = len(self.distinct_orders)
             self.order_scale = nn.Parameter(torch.empty(k, d_model).normal_(1.0, 0.02))
@@ -430,6 +553,24 @@ class MambaEncoder(nn.Module):
         else:
             self.register_parameter("order_scale", None)
             self.register_parameter("order_shift", None)
+
+    @torch.no_grad()
+    def _reset_like_mtpcr(self) -> None:
+        """``mamba_init="default"``: each layer's parameters drawn in the order MT-PCR's layer builds them."""
+        for i, block in enumerate(self.blocks):
+            block.mixer.reset_parameters()
+            if block.layout == "post-norm":
+                block.proj.reset_parameters()
+            for norm in (block.norm, None if self.ffns is None else self.ffns[i].norm):
+                if isinstance(norm, nn.LayerNorm):
+                    norm.reset_parameters()
+                elif norm is not None:
+                    norm.weight.fill_(1.0)
+            if self.ffns is not None:
+                self.ffns[i].fc1.reset_parameters()
+                self.ffns[i].fc2.reset_parameters()
+        if isinstance(self.final_norm, nn.LayerNorm):
+            self.final_norm.reset_parameters()
 
     @property
     def order_indicator(self) -> bool:
@@ -488,7 +629,8 @@ class MambaEncoder(nn.Module):
         start = 0
         for n in lens:
             s = serialize(
-                points[start : start + n], order=self.distinct_orders, grid_size=self.grid_size, depth=self.depth
+                points[start : start + n], order=self.distinct_orders, grid_size=self.grid_size, depth=self.depth,
+                cell_alignment=self.cell_alignment,
             )
             perms.append(s.order + start)
             invs.append(s.inverse + start)
@@ -518,7 +660,10 @@ class MambaEncoder(nn.Module):
                 seq = h.reshape(len(lens), lens[0], self.d_model)
             else:
                 seq = h.new_zeros(len(lens), max(lens), self.d_model).masked_scatter(mask[..., None], h)
-            seq = seq + self.mixer_dropout(block.drop_path(block.mixer(block.norm(seq))))
+            if block.layout == "post-norm":
+                seq = block.norm(seq + block.drop_path(self.mixer_dropout(block.proj(block.mixer(seq)))))
+            else:
+                seq = seq + self.mixer_dropout(block.drop_path(block.mixer(block.norm(seq))))
             if self.ffns is not None:
                 seq = self.ffns[i](seq)
             h = seq.reshape(-1, self.d_model) if mask is None else seq[mask]
@@ -530,5 +675,6 @@ class MambaEncoder(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"orders={self.orders}, grid_size={self.grid_size}, depth={self.depth}, "
-            f"order_indicator={self.order_indicator}"
+            f"order_indicator={self.order_indicator}, mamba_layer={self.mamba_layer!r}, "
+            f"mamba_init={self.mamba_init!r}, cell_alignment={self.cell_alignment!r}"
         )

@@ -18,7 +18,11 @@ Contents:
 Distances: CAST compares some thresholds with **squared** distances. :func:`matching_confidence` keeps CAST's
 squared-distance compatibility (its ``sigma`` is in squared units, as CAST's ``sigma_c``);
 :class:`FineMatching` converts CAST's squared-distance prior to a plain distance ``prior_radius`` (see
-:data:`FINE_PRIOR_RADIUS_3DMATCH`).
+:data:`FINE_PRIOR_RADIUS_3DMATCH`), or takes it in squared units (``prior_radius_sq``).
+
+CAST's code: the defaults are pcreg's; the options that compute exactly the function of CAST's / MT-PCR's code
+are ``KeypointMatching(top_k=4, top_k_scope="union", feature_bias=True)`` and
+``FineMatching(prior_radius_sq=radius)`` (the latter differs from the default by at most one float64 rounding).
 
 Examples:
     >>> import torch
@@ -37,7 +41,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ..validation import check_scalar
+from ..validation import check_bool, check_option, check_scalar
 from .attention import _check_tensor, _safe_softmax, _shape
 from .backbone import UnaryBlock
 
@@ -91,6 +95,32 @@ def _check_rows(x: Tensor, name: str, n: int, expected: str, ref: str) -> None:
 def _symmetric(w: Tensor) -> Tensor:
     upper = torch.triu(w)
     return upper + upper.T
+
+
+def _unary_block(in_channels: int, out_channels: int, group_norm: int, *, bias: bool = False) -> UnaryBlock:
+    """A :class:`pcreg.nn.backbone.UnaryBlock` whose Linear optionally has a bias (CAST's ``UnaryBlock`` default).
+
+    pcreg's unary blocks are bias-free, since GroupNorm removes most of a bias; with groups of several channels it
+    does not remove all of it, and CAST's code has it, so ``bias=True`` adds ``linear.bias``, initialised like
+    ``nn.Linear``'s (``U(-1/sqrt(in), 1/sqrt(in))``). ``bias=False`` builds exactly the plain block (same parameters,
+    same random draws).
+
+    Shape:
+        - Input: (N, in_channels), optional (B,) lengths -> (N, out_channels)
+
+    Examples:
+        >>> _unary_block(8, 4, 2, bias=True).linear.bias.shape
+        torch.Size([4])
+        >>> _unary_block(8, 4, 2).linear.bias is None
+        True
+    """
+    block = UnaryBlock(in_channels, out_channels, group_norm)
+    if check_bool(bias, "bias"):
+        lin = block.linear
+        bound = 1.0 / math.sqrt(lin.in_features) if lin.in_features else 0.0
+        lin.bias = nn.Parameter(torch.empty(lin.out_features, dtype=lin.weight.dtype, device=lin.weight.device))
+        nn.init.uniform_(lin.bias, -bound, bound)
+    return block
 
 
 def _check_index(idx: Any, name: str, shape: tuple[int, ...], expected: str, n: int) -> Tensor:
@@ -289,30 +319,45 @@ class KeypointMatches(NamedTuple):
 class KeypointMatching(nn.Module):
     """CAST's sparse keypoint matching: a soft virtual correspondence of each target keypoint (section 1.4).
 
+    One pcreg module for two of CAST's: its ``KeypointMatching`` and the ``corres_embedding`` unary block that CAST
+    applies to its output at model level (here :attr:`feature`).
+
     For anchor descriptor ``d`` (a target keypoint) and its ``P`` candidate source keypoints:
 
-    - attention logits ``a_p = proj_q(d) . proj_k(d_p)`` (bias-free projections, no scaling); invalid slots are
-      excluded (weight 0; CAST subtracts 1e12 instead, the same unless a row has no valid slot);
-    - ``top_k=None`` keeps every valid slot. CAST *intends* a per-row top-4 mask, but its indexing
-      ``mask[:, topk_idx] = 0`` un-masks the union over all rows of the rows' top-4 columns, which for more than a
-      handful of keypoints is (nearly) every column: ``None`` reproduces this effective behaviour. An int
-      ``top_k`` applies the intended per-row mask (ties: ``torch.topk``'s choice);
+    - attention logits ``a_p = proj_q(d) . proj_k(d_p)`` (bias-free projections, no scaling, no temperature);
+      invalid slots are excluded (weight 0; CAST, given a mask, subtracts 1e12 instead, the same unless a row has
+      no valid slot; its assembled model passes no mask);
+    - ``top_k`` limits the softmax to the best candidates (CAST's ``num_neighbors``: 4). ``top_k=None`` keeps
+      every valid slot. With ``top_k_scope="row"`` an int keeps each row's own ``top_k`` best slots (the intent;
+      ties: ``torch.topk``'s choice). CAST's code writes ``mask[:, topk_idx] = 0``, which keeps, **in every row**,
+      the *union over all rows* of the rows' top-``top_k`` column positions: ``top_k_scope="union"`` computes
+      exactly that (the rows' top-``top_k`` taken on the logits with invalid slots at ``-inf``; a slot is kept if
+      it is valid and its column is in the union). For more than a handful of keypoints the union is (nearly)
+      every column, so ``None`` and ``"union"`` then agree; with few keypoints they do not. Column positions
+      carry meaning only if every row orders its candidates the same way (CAST: by distance to the matched source
+      node, nearest first);
     - ``w = softmax(a)``; virtual point ``x_hat = sum w x_p``, aggregated descriptor ``d_hat = sum w d_p`` and
       uncertainty ``sigma_hat = sum w sigma_p``;
     - matching logits ``d^T W_sym d_p`` with ``W_sym = triu(W) + triu(W)^T`` (diagonal counted twice, as CAST),
-      ``W ~ N(0, 0.1^2)`` learnable;
+      ``W ~ N(0, 0.1^2)`` learnable; ``learnable=False`` is CAST's non-learnable matcher: identity projections and a
+      frozen ``W = 0.5 I`` (so ``W_sym = I``; ``W`` stays in the state dict, as CAST's);
     - the correspondence feature is ``UnaryBlock(2D + 3 -> feature_dim)`` of ``[d, d_hat, sigma, sigma_hat,
       d^T W_sym d_hat]``: the last value is the matching logit of the *aggregated* descriptor, as CAST. Its group
-      norm uses the statistics of all K rows (CAST's ``GroupNorm`` on the ``(1, C, K)`` view).
+      norm uses the statistics of all K rows (CAST's ``GroupNorm`` on the ``(1, C, K)`` view). Its Linear is
+      bias-free unless ``feature_bias=True`` (CAST's ``corres_embedding`` has a bias).
 
     A keypoint without any valid candidate gets zero weights: ``x_hat = 0``, ``d_hat = 0``, ``sigma_hat = 0``
     (drop it with ``candidate_mask.any(1)``). ``K = 0`` gives empty outputs.
 
     Args:
         descriptor_dim: D, the keypoint descriptor width (CAST: 64).
-        top_k: Per-row number of candidates kept in the softmax, or None (see above).
+        top_k: Number of candidates kept in the softmax, or None (see above; CAST: 4).
+        top_k_scope: ``"row"`` (default) or ``"union"`` (CAST's code), how an int ``top_k`` selects.
         feature_dim: Width of the output correspondence feature (CAST: 64).
         group_norm: Groups of the feature's GroupNorm (dividing ``feature_dim``; CAST: 32).
+        learnable: Learnable projections and ``W`` (default; CAST's ``learnable_matcher``: True), or CAST's fixed
+            matcher.
+        feature_bias: Give the correspondence feature's Linear a bias (CAST: True). Default False.
 
     Shape:
         - anchor_descriptors: (K, D); anchor_sigma: (K,)
@@ -328,25 +373,40 @@ class KeypointMatching(nn.Module):
         ...          torch.rand(k, p), torch.ones(k, p, dtype=torch.bool))
         >>> out.virtual_points.shape, out.matching_logits.shape, out.features.shape
         (torch.Size([5, 3]), torch.Size([5, 7]), torch.Size([5, 64]))
+        >>> cast = KeypointMatching(16, top_k=4, top_k_scope="union", group_norm=4, feature_bias=True)
+        >>> sorted(k for k in cast.state_dict() if k.startswith("feature.linear"))
+        ['feature.linear.bias', 'feature.linear.weight']
     """
 
-    def __init__(self, descriptor_dim: int = 64, *, top_k: int | None = None, feature_dim: int = 64,
-                 group_norm: int = 32) -> None:
+    def __init__(self, descriptor_dim: int = 64, *, top_k: int | None = None, top_k_scope: str = "row",
+                 feature_dim: int = 64, group_norm: int = 32, learnable: bool = True,
+                 feature_bias: bool = False) -> None:
         super().__init__()
         self.descriptor_dim = check_scalar(descriptor_dim, "descriptor_dim", kind=int, min=1)
         self.top_k = check_scalar(top_k, "top_k", kind=int, min=1, allow_none=True)
+        self.top_k_scope = check_option(top_k_scope, "top_k_scope", ("row", "union"))
         self.feature_dim = check_scalar(feature_dim, "feature_dim", kind=int, min=1)
         group_norm = check_scalar(group_norm, "group_norm", kind=int, min=1)
         if feature_dim % group_norm:
             raise ValueError(f"group_norm ({group_norm}) must divide feature_dim ({feature_dim})")
+        self.learnable = check_bool(learnable, "learnable")
+        self.feature_bias = check_bool(feature_bias, "feature_bias")
         d = self.descriptor_dim
-        self.proj_q = nn.Linear(d, d, bias=False)
-        self.proj_k = nn.Linear(d, d, bias=False)
-        self.W = nn.Parameter(torch.randn(d, d) * 0.1)
-        self.feature = UnaryBlock(2 * d + 3, feature_dim, group_norm)
+        if self.learnable:
+            self.proj_q = nn.Linear(d, d, bias=False)
+            self.proj_k = nn.Linear(d, d, bias=False)
+            self.W = nn.Parameter(torch.randn(d, d) * 0.1)
+        else:
+            self.proj_q = nn.Identity()
+            self.proj_k = nn.Identity()
+            self.W = nn.Parameter(torch.eye(d) * 0.5, requires_grad=False)
+        self.feature = _unary_block(2 * d + 3, feature_dim, group_norm, bias=self.feature_bias)
 
     def extra_repr(self) -> str:
-        return f"descriptor_dim={self.descriptor_dim}, top_k={self.top_k}, feature_dim={self.feature_dim}"
+        extra = "" if self.top_k_scope == "row" else f", top_k_scope={self.top_k_scope!r}"
+        extra += "" if self.learnable else ", learnable=False"
+        extra += ", feature_bias=True" if self.feature_bias else ""
+        return f"descriptor_dim={self.descriptor_dim}, top_k={self.top_k}, feature_dim={self.feature_dim}{extra}"
 
     def forward(self, anchor_descriptors: Tensor, anchor_sigma: Tensor, candidate_points: Tensor,
                 candidate_descriptors: Tensor, candidate_sigma: Tensor, candidate_mask: Tensor) -> KeypointMatches:
@@ -378,7 +438,12 @@ class KeypointMatching(nn.Module):
         if self.top_k is not None and self.top_k < p and k > 0:
             masked = logits.detach().masked_fill(blocked, float("-inf"))
             top = masked.topk(self.top_k, dim=1).indices
-            keep = torch.zeros_like(valid).scatter_(1, top, True)
+            if self.top_k_scope == "row":
+                keep = torch.zeros_like(valid).scatter_(1, top, True)
+            else:  # CAST's mask[:, topk_idx]: every row keeps the union of the rows' top columns
+                columns = torch.zeros(p, dtype=torch.bool, device=valid.device)
+                columns[top.flatten()] = True
+                keep = columns.expand(k, p)
             blocked = blocked | ~keep
         w = _safe_softmax(logits, blocked)  # (K, P)
         virtual_points = torch.einsum("kp,kpc->kc", w, candidate_points)
@@ -400,18 +465,23 @@ class KeypointMatching(nn.Module):
 class FineMatching(nn.Module):
     """CAST's fine (dense) matching: a soft correspondence among the ``k`` nearest target points (section 1.5).
 
-    Both clouds' features go through one shared ``Linear(feature_dim -> descriptor_dim)`` (CAST's dense
-    descriptors). For a source point ``s`` (already moved by the initial pose) and its neighbours ``t_1..t_k``:
+    Both clouds' features go through one shared ``Linear(feature_dim -> descriptor_dim)`` (:attr:`proj`). CAST
+    applies this Linear at model level (its ``descriptor``) and passes the descriptors to its ``FineMatching``; the
+    function is the same. For a source point ``s`` (already moved by the initial pose) and its neighbours ``t_1..t_k``:
 
     - prior ``omega_j = relu(1 - (||s - t_j|| / prior_radius)^2)``. CAST writes ``relu(1 - d^2 / r)`` with the
       **squared** distance and ``r = radius``, i.e. ``prior_radius = sqrt(radius)`` (the default; see
-      :data:`FINE_PRIOR_RADIUS_3DMATCH`);
+      :data:`FINE_PRIOR_RADIUS_3DMATCH`). In floating point ``sqrt(r)^2`` may differ from ``r`` by one unit in
+      the last place (float64: ``sqrt(0.15)^2 = 0.15000000000000002``; in float32 they agree);
+      ``prior_radius_sq=radius`` divides by ``r`` itself, exactly as CAST;
     - attention ``softmax_j((f_s^T W_sym f_j) * omega_j)``: ``omega`` *multiplies* the logits (a neighbour beyond
       the prior radius gets logit 0, it is not masked), padded slots are excluded; ``W_sym = triu(W) +
       triu(W)^T``, ``W ~ N(0, 0.1^2)`` learnable;
     - correspondence ``c = sum_j a_j t_j`` and weight ``relu(1 - ||s - c|| / radius)`` (Euclidean, plain radius).
 
-    A source point without any valid neighbour gets ``c = s`` and weight 0.
+    A source point without any valid neighbour gets ``c = s`` and weight 0. With ``k = 1`` the single neighbour
+    is the correspondence and the weight is the plain-distance one above (CAST's code has a separate ``k == 1``
+    branch with the weight ``relu(1 - d^2 / radius)``; its configurations use ``k = 6``).
 
     Args:
         feature_dim: F, the width of the input (level-1) features (CAST: 256).
@@ -421,6 +491,8 @@ class FineMatching(nn.Module):
             :data:`FINE_RADIUS_KITTI` = 0.75), > 0.
         prior_radius: Plain-distance radius of the prior; default ``sqrt(radius)`` (CAST's squared-distance
             prior).
+        prior_radius_sq: The prior's scale in squared units, ``omega = relu(1 - d^2 / prior_radius_sq)``, used as
+            given (CAST: ``radius``); exclusive with ``prior_radius``. Default None: ``prior_radius ** 2``.
 
     Shape:
         - source_points: (S, 3); source_feats: (S, F); target_points: (T, 3); target_feats: (T, F)
@@ -436,18 +508,28 @@ class FineMatching(nn.Module):
         >>> corr, w = fm(tgt[:5], torch.randn(5, 8), tgt, torch.randn(20, 8), idx)
         >>> corr.shape, w.shape
         (torch.Size([5, 3]), torch.Size([5]))
+        >>> FineMatching(8, 4, k=3, radius=0.15, prior_radius_sq=0.15).prior_radius_sq  # CAST's prior, exactly
+        0.15
     """
 
     def __init__(self, feature_dim: int, descriptor_dim: int = 32, *, k: int = 6, radius: float,
-                 prior_radius: float | None = None) -> None:
+                 prior_radius: float | None = None, prior_radius_sq: float | None = None) -> None:
         super().__init__()
         self.feature_dim = check_scalar(feature_dim, "feature_dim", kind=int, min=1)
         self.descriptor_dim = check_scalar(descriptor_dim, "descriptor_dim", kind=int, min=1)
         self.k = check_scalar(k, "k", kind=int, min=1)
         self.radius = check_scalar(radius, "radius", min=0.0, include_min=False)
-        if prior_radius is None:
-            prior_radius = math.sqrt(self.radius)
-        self.prior_radius = check_scalar(prior_radius, "prior_radius", min=0.0, include_min=False)
+        if prior_radius_sq is not None:
+            if prior_radius is not None:
+                raise ValueError(f"pass prior_radius ({prior_radius!r}) or prior_radius_sq ({prior_radius_sq!r}), "
+                                 "not both")
+            self.prior_radius_sq = check_scalar(prior_radius_sq, "prior_radius_sq", min=0.0, include_min=False)
+            self.prior_radius = math.sqrt(self.prior_radius_sq)
+        else:
+            if prior_radius is None:
+                prior_radius = math.sqrt(self.radius)
+            self.prior_radius = check_scalar(prior_radius, "prior_radius", min=0.0, include_min=False)
+            self.prior_radius_sq = self.prior_radius**2
         self.proj = nn.Linear(self.feature_dim, self.descriptor_dim)
         self.W = nn.Parameter(torch.randn(self.descriptor_dim, self.descriptor_dim) * 0.1)
 
@@ -475,7 +557,7 @@ class FineMatching(nn.Module):
         ft = torch.cat([ft, ft.new_zeros(1, ft.shape[1])], dim=0)[idx]  # (S, k, Dd)
         fs = self.proj(source_feats)
         d_sq = ((tp - source_points[:, None]) ** 2).sum(dim=-1)
-        omega = torch.relu(1.0 - d_sq / self.prior_radius**2)
+        omega = torch.relu(1.0 - d_sq / self.prior_radius_sq)
         logits = torch.einsum("sc,skc->sk", fs @ _symmetric(self.W), ft) * omega
         attn = _safe_softmax(logits, ~valid)
         corr = torch.einsum("sk,skc->sc", attn, tp)

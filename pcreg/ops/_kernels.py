@@ -330,6 +330,30 @@ def _write_sorted(bd, bi, c, out_idx, out_d2, i):
 
 
 @jit
+def _write_by_index(bd, bi, c, out_idx, out_d2, i):
+    """Write the c (d2, index) pairs with the K smallest indices, in increasing index order, into row i.
+
+    The indices of one row are distinct (each support is gathered once), so the rank of a pair is the number
+    of smaller indices: pytorch3d ``ball_query``'s "first K within the radius in support order".
+    """
+    k = out_idx.shape[1]
+    if c <= _RANK_SORT_MAX:
+        for a in range(c):
+            ia = bi[a]
+            r = 0
+            for b in range(c):
+                r += bi[b] < ia
+            if r < k:
+                out_idx[i, r] = ia
+                out_d2[i, r] = bd[a]
+        return
+    by_index = np.argsort(bi[:c])
+    for a in range(min(c, k)):
+        out_idx[i, a] = bi[by_index[a]]
+        out_d2[i, a] = bd[by_index[a]]
+
+
+@jit
 def _open_query_cell(qkeys, qc, cell, table, keys, voxel_offsets, start, rs, re, rd):
     """Look up the neighbour cells of query cell ``qc`` into rs/re/rd: (cloud b, count nr, cell corner ox, oy, oz).
 
@@ -359,13 +383,14 @@ def _query_in_cell(queries, i, origins, b, ox, oy, oz, cell):
 def radius_search(
     queries, qstart, qorder, qkeys, origins, cell, r2,
     table, keys, voxel_offsets, start, order, sorted_points,
-    out_idx, out_d2,
+    out_idx, out_d2, by_index=False,
 ):
-    """Fill ``out_idx``/``out_d2`` (pre-set to padding/inf) with the nearest supports within sqrt(r2).
+    """Fill ``out_idx``/``out_d2`` (pre-set to padding/inf) with supports within sqrt(r2) (``d2 <= r2``).
 
     Queries are processed cell by cell (``group_queries``): the 27 cells around a query cell are looked
     up once, and each query skips the cells farther than the radius from it. Rows are sorted by
-    (squared distance, index) and computed independently of each other.
+    (squared distance, index), keeping the K nearest, or with ``by_index`` by index alone, keeping the K
+    smallest indices; each row is computed independently of the others.
     """
     mq = qstart.shape[0] - 1
     prune2 = r2 * (1.0 + 1e-5)  # conservative against rounding of the cell faces
@@ -388,7 +413,10 @@ def radius_search(
                 bi = np.empty(2 * c, np.int64)
                 c = _gather(qx, qy, qz, nr, rs, re, rd, lx, hx, ly, hy, lz, hz, r2, prune2, sorted_points, order,
                             bd, bi)
-            _write_sorted(bd, bi, c, out_idx, out_d2, i)
+            if by_index:
+                _write_by_index(bd, bi, c, out_idx, out_d2, i)
+            else:
+                _write_sorted(bd, bi, c, out_idx, out_d2, i)
 
 
 @pjit

@@ -23,6 +23,9 @@ from ._prep import (
 
 __all__ = ["KDTree", "Neighbors", "knn", "radius_neighbors"]
 
+NEIGHBOR_ORDERS = ("nearest", "index")
+"""Values of :func:`radius_neighbors`' ``order``: the K nearest, or the first K by index (``ball_query``)."""
+
 # Grid cells are a hair larger than the radius so that floating-point rounding of the cell coordinates
 # can never hide a neighbour at distance <= radius outside the 27 visited cells.
 _CELL_MARGIN = 1.0 + 1e-6
@@ -31,7 +34,9 @@ _LEAF_SIZE = 16
 
 
 class Neighbors(NamedTuple):
-    """Neighbour indices and Euclidean distances, both (N, K), nearest first; unpacks as a tuple.
+    """Neighbour indices and Euclidean distances, both (N, K); unpacks as a tuple.
+
+    Rows list the nearest first, except after ``radius_neighbors(..., order="index")`` (support order).
 
     Attributes:
         indices: (N, K) int64 global indices into the (packed) supports; padding is ``len(supports)``.
@@ -93,14 +98,26 @@ def radius_neighbors(
     query_lengths: Any = None,
     support_lengths: Any = None,
     return_distances: bool = False,
+    order: str = "nearest",
 ) -> Any:
-    """Supports within ``radius`` of each query, as a KPConv padded index array (nearest first).
+    """Supports within ``radius`` of each query, as a KPConv padded index array (nearest first by default).
 
-    A support ``s`` is a neighbour of query ``q`` when ``||s - q|| <= radius`` (inclusive, computed in
-    float64). Each row lists the neighbours sorted by distance, ties broken by the smaller index, so the
-    result is unique and deterministic; when more than K neighbours exist, the K nearest are kept. Rows are
-    padded with the shadow index ``len(supports)`` (distance ``inf``), which lets KPConv gather from a
-    feature array with one extra zero row.
+    Two selection rules (``order``), both computed in float64, unique and deterministic:
+
+    - ``"nearest"`` (default): a support ``s`` is a neighbour of query ``q`` when ``||s - q|| <= radius``
+      (inclusive). Each row lists the neighbours sorted by distance, ties broken by the smaller index; when
+      more than K neighbours exist, the K nearest are kept.
+    - ``"index"``: the semantics of pytorch3d's ``ball_query``, which the MT-PCR / CAST code uses for every
+      KPConv neighbourhood: a support is a neighbour when ``||s - q||^2 < radius^2`` (**strict**), and a
+      row holds the **first K** neighbours in the order of the support cloud (increasing index), whatever
+      their distances; so with more than K in the radius the kept ones depend on the order of the supports.
+      The query itself counts like any support (when it is one, it is kept only if it is among the first
+      K). pytorch3d compares in the points' dtype (float32 there); here it is float64, so a support within
+      float32 rounding of the radius may be decided differently.
+
+    Rows are padded with the shadow index ``len(supports)`` (distance ``inf``) after the neighbours found,
+    in both orders (``ball_query`` pads with -1, which the authors' ``radius_search_gpu`` turns into this
+    same shadow index), which lets KPConv gather from a feature array with one extra zero row.
 
     Packed batches: queries and supports are concatenated clouds described by ``query_lengths`` and
     ``support_lengths`` (one entry per cloud in both); a query of cloud b only sees the supports of cloud
@@ -120,11 +137,14 @@ def radius_neighbors(
             None too).
         support_lengths: (B,) sizes of the packed support clouds, or None.
         return_distances: also return the distances.
+        order: ``"nearest"`` (the K nearest, inclusive radius) or ``"index"`` (the first K in support order,
+            strict radius: pytorch3d ``ball_query``, the authors' code); see above.
 
     Returns:
-        ``indices`` (Nq, K) int64, or ``Neighbors(indices, distances)`` when ``return_distances``.
-            Torch input gives tensors on the queries' device, numpy input numpy arrays; distances are in
-            the inputs' float dtype (float64 for integer input).
+        ``indices`` (Nq, K) int64, or ``Neighbors(indices, distances)`` when ``return_distances`` (the
+            distances of the listed neighbours, in row order). Torch input gives tensors on the queries'
+            device, numpy input numpy arrays; distances are in the inputs' float dtype (float64 for
+            integer input).
 
     Shape:
         - queries: (Nq, 3), supports: (Ns, 3)
@@ -133,7 +153,8 @@ def radius_neighbors(
     Raises:
         ValueError: NaN/inf, empty or misshaped points, non-positive radius or max_neighbors, lengths not
             summing to the number of points or describing different numbers of clouds, tensors on
-            different devices, or a radius too small for the supports' extent (> 1e9 cells per axis).
+            different devices, a radius too small for the supports' extent (> 1e9 cells per axis), or an
+            unknown ``order``.
         TypeError: non-numeric input, non-integer max_neighbors, ``return_distances`` not a bool.
 
     Example:
@@ -143,6 +164,13 @@ def radius_neighbors(
         >>> radius_neighbors(np.array([[0.1, 0, 0], [5.0, 0, 0]]), sup, 0.5, 3)
         array([[0, 2, 3],
                [3, 3, 3]])
+
+        ``ball_query`` order: the first 2 within the radius by index, not the 2 nearest:
+
+        >>> sup = np.array([[0.4, 0, 0], [0.3, 0, 0], [0.0, 0, 0], [0.5, 0, 0]])
+        >>> radius_neighbors(np.zeros((1, 3)), sup, 0.5, 2), radius_neighbors(np.zeros((1, 3)), sup, 0.5, 2,
+        ...                                                                    order="index")
+        (array([[2, 1]]), array([[0, 1]]))
     """
     check_same_device(queries=queries, supports=supports)
     q = prepare_points(queries, "queries")
@@ -150,18 +178,24 @@ def radius_neighbors(
     r = positive(radius, "radius")
     k = check_scalar(max_neighbors, "max_neighbors", kind=int, min=1, allow_none=True)
     return_distances = check_bool(return_distances, "return_distances")
+    if order not in NEIGHBOR_ORDERS:
+        raise ValueError(f"order must be one of {NEIGHBOR_ORDERS}, got {order!r}")
+    by_index = order == "index"
     ql, sl = prepare_pair_lengths(query_lengths, support_lengths, q.points.shape[0], s.points.shape[0])
     g = _build_grid(s.points, sl, r)
     groups = _group(q.points, ql, g)
+    # the kernels test d2 <= r2; for floats, d2 < r * r is d2 <= the largest float below r * r
+    r2 = float(np.nextafter(r * r, 0.0)) if by_index else r * r
     if k is None:
-        k = int(_count(q.points, groups, g, r).max())
+        k = int(K.radius_count(q.points, *groups, g.origins, g.cell, r2, g.table, g.keys, g.voxel_offsets, g.start,
+                               g.sorted_points).max()) if by_index else int(_count(q.points, groups, g, r).max())
     ns = s.points.shape[0]
     idx = np.full((q.points.shape[0], k), ns, dtype=np.int64)
     d2 = np.full((q.points.shape[0], k), np.inf)
     K.radius_search(
-        q.points, *groups, g.origins, g.cell, r * r,
+        q.points, *groups, g.origins, g.cell, r2,
         g.table, g.keys, g.voxel_offsets, g.start, g.order, g.sorted_points,
-        idx, d2,
+        idx, d2, by_index,
     )
     indices = q.kind.wrap(idx)
     if not return_distances:

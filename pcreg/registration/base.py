@@ -31,6 +31,7 @@ from typing import Any, ClassVar, Iterable, Mapping, Sequence
 import numpy as np
 
 from .._version import __version__
+from ..config import ConfigSection
 from ..exceptions import NotFittedError
 from ..validation import check_points, check_transform
 
@@ -215,9 +216,24 @@ class BaseRegistrator:
             else:
                 setattr(self, head, value)
                 valid[head] = value
+        targets = {head: self._expand_param(head, valid[head]) for head in nested}  # before any changes
         for head, sub in nested.items():
-            valid[head].set_params(**sub)
+            target = targets[head]
+            if not hasattr(target, "set_params"):
+                raise ValueError(f"parameter {head!r} = {target!r} has no nested parameters to set")
+            changed = target.set_params(**sub)
+            if isinstance(target, ConfigSection):  # immutable: set_params returned the changed copy
+                setattr(self, head, changed)
         return self
+
+    def _expand_param(self, name: str, value: Any) -> Any:
+        """The object behind parameter ``name`` for nested ``set_params`` (e.g. a preset name -> its tree)."""
+        return value
+
+    @classmethod
+    def _upgrade_params(cls, params: dict[str, Any]) -> dict[str, Any]:
+        """Parameters of a ``config.json`` written by an earlier release, in today's form (default: unchanged)."""
+        return params
 
     def __repr__(self) -> str:
         init = inspect.signature(type(self).__init__).parameters
@@ -419,6 +435,9 @@ def _with_info(result: RegistrationResult, **updates: Any) -> RegistrationResult
 def _encode_value(value: Any, where: str) -> Any:
     if isinstance(value, BaseRegistrator):
         return {"__registrator__": _describe(value)}
+    if isinstance(value, ConfigSection):
+        cls = type(value)
+        return {"__section__": f"{cls.__module__}.{cls.__qualname__}", "fields": value.to_dict()}
     if value is None or isinstance(value, (bool, int, float, str)):
         return value
     if isinstance(value, os.PathLike):
@@ -445,6 +464,12 @@ def _decode_value(value: Any) -> Any:
     if isinstance(value, dict):
         if "__registrator__" in value:
             return _build(value["__registrator__"])
+        if "__section__" in value:
+            cls = ConfigSection.registered(str(value["__section__"]))
+            if cls is None:
+                raise ValueError(f"config.json names configuration section {value['__section__']!r}, which is not "
+                                 "a pcreg section")
+            return cls.from_dict(value.get("fields", {}))
         if "__tuple__" in value:
             return tuple(_decode_value(v) for v in value["__tuple__"])
         if "__dict__" in value:
@@ -485,7 +510,7 @@ def _build(description: Mapping[str, Any]) -> BaseRegistrator:
     if cls is None:
         raise ValueError(f"config.json names class {name!r}, which is not a pcreg Registrator")
     params = {k: _decode_value(v) for k, v in dict(description.get("params", {})).items()}
-    return cls(**params)
+    return cls(**cls._upgrade_params(params))
 
 
 def load(path: str | os.PathLike) -> BaseRegistrator:

@@ -8,10 +8,20 @@ The metrics (see :mod:`pcreg.metrics` and the CAST / MT-PCR evaluation):
   over all pairs (keys ending in ``_all``).
 - **IR@n**, inlier ratio of the ``n`` most confident correspondences (of those with confidence above 0.1 of
   the maximum), where a correspondence is an inlier when its residual under the ground truth is below
-  ``inlier_threshold``; **FMR@n**, the fraction of pairs with IR@n > 0.05.
+  ``inlier_threshold``; **FMR@n**, the fraction of pairs with IR@n > ``fmr_threshold`` (default 0.05).
+  ``n = "all"`` (:data:`ALL_CORRESPONDENCES`) scores every correspondence above the relative confidence: the
+  IR and FMR of the CAST / MT-PCR evaluators (``engine/evaluator.py``).
 - **PIR / PMR**, the inlier ratio of the coarse (node) correspondences and the fraction of pairs with
   PIR > 0.2, for methods that report coarse correspondences (MT-PCR); NaN otherwise.
 - Time per pair (median and mean of the ``register`` call) and the number of failures (``converged=False``).
+
+Named conventions (:data:`EVALUATION_CONVENTIONS`, ``convention=``) reproduce a paper's evaluation code on
+3DMatch / 3DLoMatch: its pair list, its FMR threshold and its IR definition:
+
+| convention | 3DMatch pairs | FMR: IR > | IR over |
+|---|---|---|---|
+| `cast` | 1279 (8 scenes, non-consecutive) | 0.05 | every correspondence with confidence > 0.1 x max |
+| `mtpcr` | 830 (7 scenes: no 7-scenes-redkitchen; non-consecutive) | 0.1 | the same |
 
 Which correspondences are scored: ``info["keypoint_correspondences"]`` (points and confidences, as
 :class:`~pcreg.registration.MTPCRRegistrator` reports them) when a result or one of its pipeline steps has them;
@@ -32,13 +42,17 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ..data.threedmatch import THREEDMATCH_PAIR_LISTS, ThreeDMatchPairs
 from ..validation import check_scalar, check_transform
 from .base import DEFAULT_RRE_THRESHOLD, DEFAULT_RTE_THRESHOLD, BaseRegistrator, RegistrationResult, _pair_arrays, as_points
 
 __all__ = [
     "evaluate",
     "EvaluationReport",
+    "EvaluationConvention",
+    "EVALUATION_CONVENTIONS",
     "DEFAULT_NUM_CORRESPONDENCES",
+    "ALL_CORRESPONDENCES",
     "DEFAULT_INLIER_THRESHOLD",
     "MIN_RELATIVE_CONFIDENCE",
     "FMR_THRESHOLD",
@@ -55,10 +69,88 @@ MIN_RELATIVE_CONFIDENCE = 0.1
 """IR@n keeps only correspondences whose confidence exceeds this fraction of the pair's maximum (CAST)."""
 
 FMR_THRESHOLD = 0.05
-"""A pair counts for the feature-match recall when its inlier ratio exceeds this (CAST's ``tau_2``)."""
+"""Default ``fmr_threshold``: a pair counts for the feature-match recall when its inlier ratio exceeds this
+(CAST's ``tau_2``; the ``mtpcr`` convention uses 0.1)."""
 
 PMR_THRESHOLD = 0.2
 """A pair counts for the patch-matching recall when its patch inlier ratio exceeds this."""
+
+ALL_CORRESPONDENCES = "all"
+"""The entry of ``num_correspondences`` that scores every correspondence whose confidence exceeds
+:data:`MIN_RELATIVE_CONFIDENCE` times the pair's maximum (no top-n cut): the IR of the CAST / MT-PCR
+evaluators. Its keys in the report are ``"all"``."""
+
+
+@dataclass(frozen=True)
+class EvaluationConvention:
+    """How one paper's code evaluates 3DMatch / 3DLoMatch: pairs, thresholds and IR definition.
+
+    :func:`evaluate` applies a convention's values wherever the matching argument is left at None; an
+    explicit argument wins (and the report's ``settings`` says what was used).
+
+    Attributes:
+        name: the key in :data:`EVALUATION_CONVENTIONS`.
+        description: one line for reports.
+        pair_list: a name of :data:`pcreg.data.threedmatch.THREEDMATCH_PAIR_LISTS`: the scenes evaluated.
+        non_consecutive: leave out the consecutive fragment pairs (``j - i == 1``).
+        fmr_threshold: FMR counts a pair when its IR exceeds this.
+        num_correspondences: the n of IR@n / FMR@n (:data:`ALL_CORRESPONDENCES` for every confident one).
+        inlier_threshold: inlier distance of IR (metres).
+        min_relative_confidence: IR keeps correspondences with confidence > this times the maximum.
+        pmr_threshold: PMR counts a pair when its PIR exceeds this.
+        protocol: the recall protocol (``"3dmatch"``; ``"3dlomatch"`` is used for 3DLoMatch pairs).
+
+    Examples:
+        >>> EVALUATION_CONVENTIONS["mtpcr"].fmr_threshold, EVALUATION_CONVENTIONS["mtpcr"].pair_list
+        (0.1, 'mtpcr')
+    """
+
+    name: str
+    description: str
+    pair_list: str
+    fmr_threshold: float
+    non_consecutive: bool = True
+    num_correspondences: tuple[int | str, ...] = (ALL_CORRESPONDENCES,)
+    inlier_threshold: float = DEFAULT_INLIER_THRESHOLD
+    min_relative_confidence: float = MIN_RELATIVE_CONFIDENCE
+    pmr_threshold: float = PMR_THRESHOLD
+    protocol: str = "3dmatch"
+
+    def __post_init__(self) -> None:
+        if self.pair_list not in THREEDMATCH_PAIR_LISTS:
+            raise ValueError(f"pair_list must be one of {', '.join(map(repr, THREEDMATCH_PAIR_LISTS))}; "
+                             f"got {self.pair_list!r}")
+        check_scalar(self.fmr_threshold, "fmr_threshold", min=0.0, max=1.0, include_min=False)
+        check_scalar(self.pmr_threshold, "pmr_threshold", min=0.0, max=1.0, include_min=False)
+        check_scalar(self.inlier_threshold, "inlier_threshold", min=0.0, include_min=False)
+        check_scalar(self.min_relative_confidence, "min_relative_confidence", min=0.0, max=1.0)
+        _check_counts(self.num_correspondences)
+
+    def select(self, pairs: Any) -> Any:
+        """``pairs`` narrowed to this convention's pair list, when it is a :class:`~pcreg.data.ThreeDMatchPairs`.
+
+        The dataset is read again with ``pair_list`` and ``non_consecutive`` set (its other options and its
+        seed kept; a ``scenes`` selection stays). Other pair sequences are returned as they are.
+
+        Raises:
+            ValueError: the dataset already uses another named pair list.
+        """
+        if not isinstance(pairs, ThreeDMatchPairs):
+            return pairs
+        if pairs.pair_list not in (None, self.pair_list):
+            raise ValueError(
+                f"convention {self.name!r} evaluates pair_list={self.pair_list!r}, but the pairs were read with "
+                f"pair_list={pairs.pair_list!r}: read them with pair_list={self.pair_list!r} or None, or pass "
+                "the thresholds without a convention"
+            )
+        non_consecutive = self.non_consecutive or pairs.non_consecutive
+        if pairs.pair_list == self.pair_list and pairs.non_consecutive == non_consecutive:
+            return pairs
+        return ThreeDMatchPairs(
+            pairs.root, pairs.benchmark, layout=pairs.layout, voxel_size=pairs.voxel_size,
+            max_points=pairs.max_points, non_consecutive=non_consecutive, pair_list=self.pair_list,
+            scenes=pairs.scene_selection, random_state=pairs.seed,
+        )
 
 _PATCH_RADIUS_FACTOR = 1.5  # default PIR radius = 1.5 * inlier_threshold (0.15 m on 3DMatch, CAST's 2 sigma_r)
 
@@ -118,7 +210,11 @@ class EvaluationReport:
             ``num_successes``); ``rre_mean_all``, ``rre_median_all``, ``rte_mean_all``, ``rte_median_all``
             over every pair; ``inlier_ratio`` and ``feature_match_recall`` (``str(n)`` -> mean IR@n, FMR@n);
             ``patch_inlier_ratio``, ``patch_matching_recall``; ``time_median``, ``time_mean``; ``failures``.
-        settings: the thresholds used (``inlier_threshold``, ``patch_radius``, ``num_correspondences``, ...).
+        settings: what the numbers were computed with: ``convention`` (its name, or None) and
+            ``convention_description``; ``benchmark``, ``pair_list`` and ``non_consecutive`` of
+            :class:`~pcreg.data.ThreeDMatchPairs` (None for other pairs); ``protocols``, ``inlier_threshold``,
+            ``patch_radius``, ``num_correspondences``, ``min_relative_confidence``, ``fmr_threshold``,
+            ``pmr_threshold``.
 
     Values that do not apply are NaN in memory and ``null`` in JSON. Treat the dicts as read-only.
 
@@ -196,11 +292,37 @@ class EvaluationReport:
         return cls.from_dict(data)
 
     def to_markdown(self) -> str:
-        """The summary as a two-column Markdown table (rows that do not apply are left out)."""
-        s = self.summary
+        """The summary as a two-column Markdown table (rows that do not apply are left out).
+
+        The first rows state the method, the convention, the pairs (with the 3DMatch pair list) and the
+        thresholds the numbers were computed with.
+        """
+        s, st = self.summary, self.settings
         name = " ".join(self.method.split())
         name = name if len(name) <= 100 else name[:97] + "..."
-        rows: list[tuple[str, str]] = [("method", name.replace("|", "\\|")), ("pairs", str(s["num_pairs"]))]
+        rows: list[tuple[str, str]] = [("method", name.replace("|", "\\|"))]
+        convention = "none (pcreg defaults)"
+        if st.get("convention"):
+            convention = str(st["convention"]) + (f": {st['convention_description']}"
+                                                  if st.get("convention_description") else "")
+        rows.append(("convention", convention.replace("|", "\\|")))
+        pairs = str(s["num_pairs"])
+        if st.get("benchmark"):
+            parts = [str(st["benchmark"])]
+            if st.get("pair_list"):
+                parts.append(f"pair list {st['pair_list']}")
+            if st.get("non_consecutive"):
+                parts.append("non-consecutive")
+            pairs += f" ({', '.join(parts)})"
+        rows.append(("pairs", pairs))
+        if "fmr_threshold" in st:
+            thresholds = [f"inlier distance {_fmt(st.get('inlier_threshold'))}",
+                          f"confidence > {_fmt(st.get('min_relative_confidence'))} x max",
+                          f"FMR: IR > {_fmt(st['fmr_threshold'])}"]
+            if not math.isnan(s["patch_inlier_ratio"]):
+                thresholds += [f"PMR: PIR > {_fmt(st.get('pmr_threshold'))}",
+                               f"PIR radius {_fmt(st.get('patch_radius'))}"]
+            rows.append(("thresholds", ", ".join(thresholds)))
         for name, p in s["protocols"].items():
             rows.append((f"RR ({name})", _fmt(p["recall"], "%")))
             rows.append((f"RRE mean / median, successful ({name}) [deg]",
@@ -211,7 +333,8 @@ class EvaluationReport:
         rows.append(("RTE mean / median, all pairs", f"{_fmt(s['rte_mean_all'])} / {_fmt(s['rte_median_all'])}"))
         for n, ir in s["inlier_ratio"].items():
             if not (isinstance(ir, float) and math.isnan(ir)):
-                rows.append((f"IR@{n} / FMR@{n}", f"{_fmt(ir, '%')} / {_fmt(s['feature_match_recall'][n], '%')}"))
+                label = "IR / FMR (all confident correspondences)" if n == ALL_CORRESPONDENCES else f"IR@{n} / FMR@{n}"
+                rows.append((label, f"{_fmt(ir, '%')} / {_fmt(s['feature_match_recall'][n], '%')}"))
         if not math.isnan(s["patch_inlier_ratio"]):
             rows.append(("PIR / PMR", f"{_fmt(s['patch_inlier_ratio'], '%')} / {_fmt(s['patch_matching_recall'], '%')}"))
         rows.append(("time per pair, median / mean", f"{_fmt(s['time_median'], 's')} / {_fmt(s['time_mean'], 's')}"))
@@ -295,20 +418,73 @@ def _protocol_key(p: Any) -> str:
     return ",".join(parts)
 
 
-def _check_counts(num_correspondences: Any) -> tuple[int, ...]:
-    if isinstance(num_correspondences, (int, np.integer)):
-        num_correspondences = (int(num_correspondences),)
+def _check_counts(num_correspondences: Any) -> tuple[int | str, ...]:
+    if isinstance(num_correspondences, (int, np.integer, str)):
+        num_correspondences = (num_correspondences,)
     try:
         counts = tuple(num_correspondences)
     except TypeError:
-        raise TypeError(f"num_correspondences must be a list of positive ints, got {num_correspondences!r}") from None
+        raise TypeError(f"num_correspondences must be a list of positive ints (or {ALL_CORRESPONDENCES!r}), "
+                        f"got {num_correspondences!r}") from None
     if not counts:
         raise ValueError("num_correspondences must hold at least one count, e.g. (250, 500, 1000, 2500, 5000)")
-    return tuple(check_scalar(n, f"num_correspondences[{i}]", kind=int, min=1) for i, n in enumerate(counts))
+    out: list[int | str] = []
+    for i, n in enumerate(counts):
+        if isinstance(n, str):
+            if n != ALL_CORRESPONDENCES:
+                raise ValueError(f"num_correspondences[{i}] must be a positive int or {ALL_CORRESPONDENCES!r} "
+                                 f"(every confident correspondence), got {n!r}")
+            out.append(n)
+        else:
+            out.append(check_scalar(n, f"num_correspondences[{i}]", kind=int, min=1))
+    if len(set(out)) != len(out):
+        raise ValueError(f"num_correspondences holds a count twice: {list(counts)}")
+    return tuple(out)
+
+
+def _resolve_convention(convention: Any) -> EvaluationConvention | None:
+    if convention is None or isinstance(convention, EvaluationConvention):
+        return convention
+    if not isinstance(convention, str):
+        raise TypeError(f"convention must be None, a name of EVALUATION_CONVENTIONS or an EvaluationConvention, "
+                        f"got {type(convention).__name__}")
+    if convention not in EVALUATION_CONVENTIONS:
+        raise ValueError(f"convention must be one of {', '.join(map(repr, EVALUATION_CONVENTIONS))} "
+                         f"(see EVALUATION_CONVENTIONS), or None; got {convention!r}")
+    return EVALUATION_CONVENTIONS[convention]
+
+
+def _is_3dlomatch(pairs: Any) -> bool:
+    return isinstance(pairs, ThreeDMatchPairs) and pairs.benchmark_name == "3DLoMatch"
 
 
 def _stat(f, values: np.ndarray) -> float:
     return float(f(values)) if values.size else float("nan")
+
+
+EVALUATION_CONVENTIONS: dict[str, EvaluationConvention] = {
+    "cast": EvaluationConvention(
+        "cast", "CAST's evaluator (engine/evaluator.py, evaluate_RR.py): FMR = IR > 0.05, CAST's pair list",
+        pair_list="cast", fmr_threshold=0.05,
+    ),
+    "mtpcr": EvaluationConvention(
+        "mtpcr", "MT-PCR's evaluator (engine/evaluator.py, evaluate_RR.py): FMR = IR > 0.1, MT-PCR's 7-scene "
+        "3DMatch list", pair_list="mtpcr", fmr_threshold=0.1,
+    ),
+}
+"""The evaluation conventions of :func:`evaluate` (``convention=``) and ``pcreg evaluate --convention``.
+
+Both follow their paper's evaluator (``engine/evaluator.py``, run by ``evaluate_RR.py``): non-consecutive
+pairs; IR over every correspondence with confidence > 0.1 x the pair's maximum, inlier distance 0.1 m
+(``num_correspondences=("all",)``); PMR = PIR > 0.2; RR = RMSE (gt.info form) < 0.2 m, per scene then over
+scenes. They differ in:
+
+- ``"cast"``: FMR = IR > 0.05; CAST's pair list (3DMatch: 8 scenes, 1279 pairs).
+- ``"mtpcr"``: FMR = IR > 0.1, as MT-PCR's evaluator computes it; MT-PCR's pair list (3DMatch without
+  ``7-scenes-redkitchen``: 7 scenes, 830 pairs).
+
+On 3DLoMatch both lists hold the same 1726 non-consecutive pairs.
+"""
 
 
 def evaluate(
@@ -320,7 +496,9 @@ def evaluate(
     rte_threshold: float | None = None,
     inlier_threshold: float | None = None,
     patch_radius: float | None = None,
-    num_correspondences: Sequence[int] = DEFAULT_NUM_CORRESPONDENCES,
+    num_correspondences: Sequence[int | str] | None = None,
+    fmr_threshold: float | None = None,
+    convention: str | EvaluationConvention | None = None,
     method: str | None = None,
     verbose: int = 0,
 ) -> EvaluationReport:
@@ -342,7 +520,16 @@ def evaluate(
             your data, e.g. 0.6 m on KITTI).
         patch_radius: distance below which a coarse correspondence counts for PIR (default
             1.5 * ``inlier_threshold``: 0.15 m on 3DMatch).
-        num_correspondences: the n of IR@n and FMR@n.
+        num_correspondences: the n of IR@n and FMR@n: positive ints and/or :data:`ALL_CORRESPONDENCES`
+            (``"all"``: every correspondence with confidence > 0.1 x the maximum). Default
+            :data:`DEFAULT_NUM_CORRESPONDENCES`, or the convention's (``("all",)``).
+        fmr_threshold: FMR counts a pair when its IR exceeds this, in (0, 1] (default
+            :data:`FMR_THRESHOLD` = 0.05, or the convention's).
+        convention: None, a name of :data:`EVALUATION_CONVENTIONS` (``"cast"``, ``"mtpcr"``) or an
+            :class:`EvaluationConvention`: a paper's evaluation of 3DMatch / 3DLoMatch. It sets every
+            argument above that is left at None (the protocol becomes ``"3dmatch"``, or ``"3dlomatch"`` on
+            3DLoMatch pairs) and narrows :class:`~pcreg.data.ThreeDMatchPairs` to its pair list
+            (:meth:`EvaluationConvention.select`); other pair sequences are scored as given.
         method: the name shown in the report (default: the Registrator's ``repr``).
         verbose: 0 silent; > 0 a tqdm progress bar.
 
@@ -355,7 +542,9 @@ def evaluate(
     Raises:
         TypeError: ``registrator`` is not a Registrator; a pair of the wrong kind.
         ValueError: no pairs; a pair without ground truth; bad thresholds or counts (named in the message);
-            an unknown protocol; a 3DMatch protocol on pairs without ``extras["info"]``.
+            an unknown protocol or convention (the message lists the valid ones); a 3DMatch protocol on
+            pairs without ``extras["info"]``; a ThreeDMatchPairs read with another named pair list than
+            the convention's.
 
     Examples:
         >>> import numpy as np
@@ -366,6 +555,9 @@ def evaluate(
         ...                   num_correspondences=(100,))
         >>> report.summary["num_pairs"], report.summary["feature_match_recall"]["100"]
         (2, 1.0)
+        >>> evaluate(ICPRegistrator(voxel_size=0.05), [(pts, pts, np.eye(4))], protocol="kitti",
+        ...          convention="mtpcr").settings["fmr_threshold"]
+        0.1
     """
     from ..metrics import pose_error_summary, registration_recall, rotation_error, translation_error
     from ..metrics import feature_match_recall, inlier_ratio, patch_inlier_ratio, patch_matching_recall
@@ -373,11 +565,23 @@ def evaluate(
 
     if not isinstance(registrator, BaseRegistrator):
         raise TypeError(f"registrator must be a pcreg Registrator (BaseRegistrator), got {type(registrator).__name__}")
+    conv = _resolve_convention(convention)
+    if conv is not None:
+        inlier_threshold = conv.inlier_threshold if inlier_threshold is None else inlier_threshold
+        num_correspondences = conv.num_correspondences if num_correspondences is None else num_correspondences
+        fmr_threshold = conv.fmr_threshold if fmr_threshold is None else fmr_threshold
+        min_relative_confidence, pmr_threshold = conv.min_relative_confidence, conv.pmr_threshold
+        if protocol is None and rre_threshold is None and rte_threshold is None:
+            protocol = "3dlomatch" if _is_3dlomatch(pairs) else conv.protocol
+    else:
+        min_relative_confidence, pmr_threshold = MIN_RELATIVE_CONFIDENCE, PMR_THRESHOLD
     inlier_threshold = check_scalar(DEFAULT_INLIER_THRESHOLD if inlier_threshold is None else inlier_threshold,
                                     "inlier_threshold", min=0.0, include_min=False)
     patch_radius = check_scalar(_PATCH_RADIUS_FACTOR * inlier_threshold if patch_radius is None else patch_radius,
                                 "patch_radius", min=0.0, include_min=False)
-    counts = _check_counts(num_correspondences)
+    counts = _check_counts(DEFAULT_NUM_CORRESPONDENCES if num_correspondences is None else num_correspondences)
+    fmr_threshold = check_scalar(FMR_THRESHOLD if fmr_threshold is None else fmr_threshold, "fmr_threshold",
+                                 min=0.0, max=1.0, include_min=False)
     verbose = check_scalar(verbose, "verbose", kind=int, min=0)
     if method is not None and not isinstance(method, str):
         raise TypeError(f"method must be a str (a name for the report) or None, got {type(method).__name__}")
@@ -385,6 +589,11 @@ def evaluate(
         rre_threshold, rte_threshold = DEFAULT_RRE_THRESHOLD, DEFAULT_RTE_THRESHOLD
     protocols, _ = _resolve(protocol, rre_threshold, rte_threshold, None)  # validates early
 
+    if conv is not None:
+        pairs = conv.select(pairs)
+    selection = ({"benchmark": pairs.benchmark_name or pairs.benchmark, "pair_list": pairs.pair_list, "non_consecutive": pairs.non_consecutive}
+                 if isinstance(pairs, ThreeDMatchPairs) else {"benchmark": None, "pair_list": None,
+                                                               "non_consecutive": None})
     if not hasattr(pairs, "__len__") or not hasattr(pairs, "__getitem__"):
         pairs = list(pairs)  # datasets stay lazy: one pair in memory at a time
     if len(pairs) == 0:
@@ -417,8 +626,9 @@ def evaluate(
         seconds = time.perf_counter() - t0
 
         p, q, w = _correspondences(result, src, tgt)
-        irs = {str(n): (inlier_ratio(p, q, T, threshold=inlier_threshold, scores=w, top_k=n,
-                                     min_relative_score=MIN_RELATIVE_CONFIDENCE) if len(p) else float("nan"))
+        irs = {str(n): (inlier_ratio(p, q, T, threshold=inlier_threshold, scores=w,
+                                     top_k=None if n == ALL_CORRESPONDENCES else n,
+                                     min_relative_score=min_relative_confidence) if len(p) else float("nan"))
                for n in counts}
         coarse = _coarse_points(result)
         if coarse is not None:
@@ -474,7 +684,7 @@ def evaluate(
         else:
             v = np.nan_to_num(v, nan=0.0)  # a pair without correspondences has IR 0 (a feature-match failure)
             ir_summary[str(n)] = float(v.mean())
-            fmr_summary[str(n)] = feature_match_recall(v, FMR_THRESHOLD)
+            fmr_summary[str(n)] = feature_match_recall(v, fmr_threshold)
     pirs = np.array([r["patch_inlier_ratio"] for r in records])
     has_pir = ~np.isnan(pirs)
     summary = {
@@ -487,20 +697,23 @@ def evaluate(
         "inlier_ratio": ir_summary,
         "feature_match_recall": fmr_summary,
         "patch_inlier_ratio": float(pirs[has_pir].mean()) if has_pir.any() else float("nan"),
-        "patch_matching_recall": (patch_matching_recall(pirs[has_pir], PMR_THRESHOLD) if has_pir.any()
+        "patch_matching_recall": (patch_matching_recall(pirs[has_pir], pmr_threshold) if has_pir.any()
                                   else float("nan")),
         "time_median": _stat(np.median, times),
         "time_mean": _stat(np.mean, times),
         "failures": int(sum(not r["converged"] for r in records)),
     }
     settings = {
+        "convention": None if conv is None else conv.name,
+        "convention_description": None if conv is None else conv.description,
+        **selection,
         "protocols": list(summary_protocols),
         "inlier_threshold": float(inlier_threshold),
         "patch_radius": float(patch_radius),
         "num_correspondences": list(counts),
-        "min_relative_confidence": MIN_RELATIVE_CONFIDENCE,
-        "fmr_threshold": FMR_THRESHOLD,
-        "pmr_threshold": PMR_THRESHOLD,
+        "min_relative_confidence": float(min_relative_confidence),
+        "fmr_threshold": float(fmr_threshold),
+        "pmr_threshold": float(pmr_threshold),
     }
     if method is None:
         method = " ".join(repr(registrator).split())  # one line

@@ -14,7 +14,7 @@ import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -30,8 +30,6 @@ WEIGHTS_NAME = "weights.pt"
 
 PRETRAINED = {"cpu-small": "cpu-small"}
 """Shipped weights by name: folders under ``pcreg/weights/`` written by :meth:`MTPCRRegistrator.save`."""
-
-_AUGMENTATIONS = (None, "3dmatch", "kitti", "geotransformer_3dmatch")
 
 
 class _ScaledPairs(Sequence):
@@ -71,27 +69,24 @@ class MTPCRRegistrator(BaseRegistrator):
     """MT-PCR (hybrid Mamba-Transformer coarse-to-fine registration) as a Registrator.
 
     Args:
-        config: an MT-PCR preset name (``"cpu-small"``, ``"3dmatch"``, ``"kitti"``) or a dict of
-            :class:`~pcreg.models.MTPCRConfig` fields (``MTPCRConfig.to_dict()``; a ``"preset"`` key picks the base).
+        config: the network's configuration: an :class:`~pcreg.models.MTPCRConfig` tree, a name of
+            :data:`pcreg.models.PRESETS` (``"cpu-small"``, ``"3dmatch"``, ``"kitti"``, ``"cast-3dmatch"``, ...),
+            or a dict (``MTPCRConfig.to_dict()``; a ``"preset"`` key picks the base and the rest overrides it).
+        recipe: the training recipe: a :class:`~pcreg.training.TrainingRecipe`, a name of
+            :data:`pcreg.training.RECIPES`, or a dict of its fields; None: the recipe named like ``config``
+            when that is a preset name, else ``TrainingRecipe()``.
         weights: a weights file (``weights.pt``), a saved MTPCRRegistrator folder, or a :data:`PRETRAINED`
             name; loaded by ``fit`` (as the starting point when training data is given).
         voxel_size: voxel size of the user's data, in its unit (None: the model's own).
-        epochs: training epochs.
-        lr: AdamW learning rate.
-        weight_decay: AdamW weight decay.
-        lr_step: epochs between learning-rate decays.
-        lr_gamma: learning-rate decay factor.
-        grad_clip: gradient-norm clip.
-        pretrain_epochs: teacher-forced first epochs (None: the config's).
-        augmentation: joint augmentation of the training pairs: None or a name of
-            :data:`pcreg.data.AUGMENTATION_PRESETS`.
         checkpoint_dir: folder of the training checkpoint (needed for ``fit(..., resume=True)``).
         checkpoint_every: steps between checkpoints.
         max_time: stop training after this many seconds (with a checkpoint); resume later.
-        max_steps_per_epoch: cap on the pairs used per epoch.
         device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"`` or ``"cuda:<i>"``.
         random_state: integer seed of initialisation, data order and every training step.
         verbose: 0 silent; 1 progress bars.
+
+    Nested parameters reach into both trees: ``set_params(config__coarse__num_seeds=32, recipe__epochs=3)``
+    (a preset name is expanded to its tree first).
 
     Attributes:
         model_: the fitted :class:`~pcreg.models.MTPCR` (in eval mode).
@@ -108,9 +103,11 @@ class MTPCRRegistrator(BaseRegistrator):
 
     Examples:
         >>> from pcreg.registration import MTPCRRegistrator
-        >>> reg = MTPCRRegistrator(voxel_size=0.025, epochs=1, random_state=0)  # 3DMatch-like data, metres
-        >>> reg.get_params()["voxel_size"], reg.set_params(epochs=3).epochs
+        >>> reg = MTPCRRegistrator(voxel_size=0.025, recipe={"epochs": 1}, random_state=0)  # 3DMatch-like, metres
+        >>> reg.get_params()["voxel_size"], reg.set_params(recipe__epochs=3).recipe.epochs
         (0.025, 3)
+        >>> reg.set_params(config__coarse__num_seeds=32).config.coarse.num_seeds
+        32
         >>> reg.predict(np.zeros((100, 3)), np.zeros((100, 3)))
         Traceback (most recent call last):
           ...
@@ -124,41 +121,25 @@ class MTPCRRegistrator(BaseRegistrator):
 
     def __init__(
         self,
-        config: str | dict = "cpu-small",
+        config: Any = "cpu-small",
         weights: str | os.PathLike | None = None,
         *,
+        recipe: Any = None,
         voxel_size: float | None = None,
-        epochs: int = 10,
-        lr: float = 1e-4,
-        weight_decay: float = 1e-4,
-        lr_step: int = 5,
-        lr_gamma: float = 0.9,
-        grad_clip: float = 0.5,
-        pretrain_epochs: int | None = None,
-        augmentation: str | None = None,
         checkpoint_dir: str | os.PathLike | None = None,
         checkpoint_every: int = 200,
         max_time: float | None = None,
-        max_steps_per_epoch: int | None = None,
         device: str = "auto",
         random_state: int = 0,
         verbose: int = 1,
     ) -> None:
         self.config = config
         self.weights = weights
+        self.recipe = recipe
         self.voxel_size = voxel_size
-        self.epochs = epochs
-        self.lr = lr
-        self.weight_decay = weight_decay
-        self.lr_step = lr_step
-        self.lr_gamma = lr_gamma
-        self.grad_clip = grad_clip
-        self.pretrain_epochs = pretrain_epochs
-        self.augmentation = augmentation
         self.checkpoint_dir = checkpoint_dir
         self.checkpoint_every = checkpoint_every
         self.max_time = max_time
-        self.max_steps_per_epoch = max_steps_per_epoch
         self.device = device
         self.random_state = random_state
         self.verbose = verbose
@@ -174,20 +155,55 @@ class MTPCRRegistrator(BaseRegistrator):
         if isinstance(cfg, MTPCRConfig):
             return cfg
         if isinstance(cfg, dict):
-            d = dict(cfg)
-            base = d.pop("preset", None)
-            if base is not None:
-                return MTPCRConfig.preset(base, **d)
-            return MTPCRConfig.from_dict(d)
-        raise TypeError(f"config must be a preset name or a dict of MTPCRConfig fields, got {type(cfg).__name__}")
+            return MTPCRConfig.from_dict(cfg)
+        raise TypeError(f"config must be an MTPCRConfig, a preset name or a dict of its sections, got "
+                        f"{type(cfg).__name__}")
+
+    def _training_recipe(self):
+        from ..training import RECIPES, TrainingRecipe, as_recipe
+
+        if self.recipe is None:
+            name = self.config if isinstance(self.config, str) else None
+            return RECIPES[name] if name in RECIPES else TrainingRecipe()
+        return as_recipe(self.recipe)
+
+    def _expand_param(self, name: str, value: Any) -> Any:
+        if name == "config":
+            return self._model_config()
+        if name == "recipe":
+            return self._training_recipe()
+        return value
+
+    #: parameters of earlier releases that now live in the training recipe, by their recipe name
+    _LEGACY_RECIPE_PARAMS: ClassVar[dict[str, str]] = {
+        "epochs": "epochs", "lr": "lr", "weight_decay": "weight_decay", "lr_step": "lr_step",
+        "lr_gamma": "lr_gamma", "grad_clip": "grad_clip", "pretrain_epochs": "pretrain_epochs",
+        "augmentation": "augmentation", "max_steps_per_epoch": "max_steps_per_epoch"}
+
+    @classmethod
+    def _upgrade_params(cls, params: dict[str, Any]) -> dict[str, Any]:
+        """Read a ``config.json`` of an earlier release: flat config and training parameters become the trees."""
+        from ..models.config import is_legacy_config, legacy_config
+
+        params = dict(params)
+        old = {cls._LEGACY_RECIPE_PARAMS[k]: params.pop(k) for k in list(params) if k in cls._LEGACY_RECIPE_PARAMS}
+        config = params.get("config")
+        from_config: dict[str, Any] = {}
+        if is_legacy_config(config):
+            params["config"], from_config = legacy_config(config)
+        if old or from_config:
+            from ..training import TrainingRecipe
+
+            fields = {**from_config, **{k: v for k, v in old.items() if v is not None}}
+            params["recipe"] = TrainingRecipe(**fields)
+        return params
 
     def _validate_params(self) -> None:
-        from ..validation import check_option, check_scalar
+        from ..validation import check_scalar
 
         self._model_config()
+        self._training_recipe()
         check_scalar(self.voxel_size, "voxel_size", min=0.0, include_min=False, allow_none=True)
-        check_scalar(self.epochs, "epochs", kind=int, min=0)
-        check_option(self.augmentation, "augmentation", _AUGMENTATIONS)
         if not isinstance(self.device, str) or not (self.device in ("auto", "cpu", "cuda")
                                                      or self.device.startswith("cuda:")):
             raise ValueError(f"device must be 'auto', 'cpu', 'cuda' or 'cuda:<index>', got {self.device!r}")
@@ -276,6 +292,33 @@ class MTPCRRegistrator(BaseRegistrator):
             reg._load_state(folder)  # on the requested device (a config that does not fit raises)
         return reg
 
+    @classmethod
+    def from_upstream(cls, path: str | os.PathLike, preset: str = "3dmatch", **params: Any) -> MTPCRRegistrator:
+        """A fitted Registrator with the network of an authors' checkpoint (MT-PCR or CAST).
+
+        ``config`` is the upstream-exact preset (``"3dmatch"``, ``"kitti"``, ``"cast-3dmatch"``,
+        ``"cast-kitti"``), so the result computes the authors' function; ``params`` set the other parameters
+        (``voxel_size`` for data in other units, ``device``, ...). It saves and loads like any
+        MTPCRRegistrator (the weights then in pcreg's layout).
+
+        Raises:
+            FileNotFoundError, ValueError: see :meth:`pcreg.models.MTPCR.from_upstream`.
+
+        Examples:
+            >>> MTPCRRegistrator.from_upstream("no-such-file.pth.tar")
+            Traceback (most recent call last):
+              ...
+            FileNotFoundError: no upstream checkpoint at 'no-such-file.pth.tar'
+        """
+        from ..models import MTPCR
+
+        reg = cls(config=preset, **params)
+        reg._validate_params()
+        model = MTPCR.from_upstream(path, reg._model_config(), device=reg._torch_device())
+        reg.model_ = model.eval()
+        reg.history_ = []
+        return reg
+
     # -- training --------------------------------------------------------------------------------------------
 
     def _training_pairs(self, pairs: Sequence[Any], *, augment: bool = True) -> Sequence[Any]:
@@ -284,19 +327,17 @@ class MTPCRRegistrator(BaseRegistrator):
 
         cfg = self._model_config()
         data_voxel = cfg.voxel_size if self.voxel_size is None else float(self.voxel_size)
-        if augment and self.augmentation is not None:
-            pairs = AugmentedPairs(pairs, AUGMENTATION_PRESETS[self.augmentation], random_state=self.random_state)
+        augmentation = self._training_recipe().augmentation
+        if augment and augmentation is not None:
+            pairs = AugmentedPairs(pairs, AUGMENTATION_PRESETS[augmentation], random_state=self.random_state)
         return _ScaledPairs(pairs, cfg.voxel_size, data_voxel)
 
     def _trainer(self, model):
         from ..training import Trainer
 
-        return Trainer(
-            model, epochs=self.epochs, lr=self.lr, weight_decay=self.weight_decay, lr_step=self.lr_step,
-            lr_gamma=self.lr_gamma, grad_clip=self.grad_clip, pretrain_epochs=self.pretrain_epochs,
-            checkpoint_dir=self.checkpoint_dir, checkpoint_every=self.checkpoint_every, max_time=self.max_time,
-            max_steps_per_epoch=self.max_steps_per_epoch, random_state=self.random_state, verbose=self.verbose,
-        )
+        return Trainer(model, self._training_recipe(), checkpoint_dir=self.checkpoint_dir,
+                       checkpoint_every=self.checkpoint_every, max_time=self.max_time,
+                       random_state=self.random_state, verbose=self.verbose)
 
     def fit(self, pairs: Sequence[Any] | None = None, *, validation: Sequence[Any] | None = None,
             resume: bool = False) -> MTPCRRegistrator:
@@ -344,7 +385,7 @@ class MTPCRRegistrator(BaseRegistrator):
         No poses are needed: :class:`~pcreg.data.ScanPairs` cuts two partial views of every cloud,
         resamples them independently, moves one by a random rigid motion and records that motion as the
         ground truth. Training starts from ``weights`` (or the current ``model_``) and follows the same
-        recipe as :meth:`fit` (``epochs``, ``lr``, ...).
+        recipe as :meth:`fit` (``recipe``).
 
         Args:
             clouds: one cloud, a list of clouds, or a dict ``name -> cloud`` ((N, 3) arrays, in the data's unit).

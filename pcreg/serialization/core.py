@@ -30,6 +30,7 @@ Array = Union[np.ndarray, "torch.Tensor"]
 
 __all__ = [
     "ORDERS",
+    "CELL_ALIGNMENTS",
     "MAX_DEPTH",
     "Quantization",
     "Serialization",
@@ -62,6 +63,19 @@ _ORDER_SPEC = {
 
 ORDERS: tuple[str, ...] = tuple(_ORDER_SPEC)
 """Every accepted ``order``: the four Pointcept curves, then the six lexicographic axis orders."""
+
+CELL_ALIGNMENTS: tuple[str, ...] = ("cloud", "world")
+"""Accepted ``cell_alignment`` of :func:`quantize` / :func:`serialize`.
+
+- ``"cloud"`` (pcreg's default): ``floor((points - min(points)) / grid_size)``, cells start at each cloud's
+  minimum corner, computed in float64.
+- ``"world"`` (MT-PCR's and Pointcept's serializer): ``floor(points / grid_size) - min(floor(points / grid_size))``,
+  cells are aligned to the multiples of ``grid_size`` in the points' own frame (then shifted so the smallest
+  cell index is 0), computed in the points' floating dtype (float32 stays float32, as torch does it).
+
+The two can put a point in different cells (the grids are offset by ``min mod grid_size``), so the curve orders
+can differ; the same cells always give the same codes.
+"""
 
 _EMPTY = np.zeros(0, dtype=np.int64)
 
@@ -392,11 +406,48 @@ def _ceil_sig(x: float, digits: int = 4) -> float:
     return float(np.ceil(x * scale * (1 + 1e-12)) / scale)
 
 
-def _quantize_np(points: Any, grid_size: Any, depth: Any, batch: Any):
+def _check_alignment(cell_alignment: Any) -> str:
+    if not isinstance(cell_alignment, str):
+        raise TypeError(
+            f"cell_alignment must be a str, one of {', '.join(map(repr, CELL_ALIGNMENTS))}; got {cell_alignment!r}"
+        )
+    return check_option(cell_alignment, "cell_alignment", CELL_ALIGNMENTS)
+
+
+def _world_cells(native: Any, pts: np.ndarray, grid_size: float, b: np.ndarray, n_batches: int):
+    """``floor(p / g)`` in the points' float dtype, shifted by its per-cloud minimum: (grid, cell minimum per cloud).
+
+    The cell minimum has one row per cloud id (zeros for absent ids, flagged by the caller).
+    """
+    work = np.float32 if isinstance(native, np.ndarray) and native.dtype == np.float32 else np.float64
+    p = pts.astype(work, copy=False)
+    with np.errstate(over="ignore", invalid="ignore"):
+        scaled = np.floor(p / work(grid_size))
+    big = float(np.abs(scaled).max()) if scaled.size else 0.0
+    if not big < 2.0**62:
+        row = int(np.flatnonzero(~(np.abs(scaled) < 2.0**62).all(axis=1))[0])
+        raise ValueError(
+            f"grid_size={grid_size:g} with cell_alignment='world' gives the cell index {big:g} (point {row}), "
+            "beyond int64; use a larger grid_size or cell_alignment='cloud'"
+        )
+    cells = scaled.astype(np.int64)
+    if b.shape[0] != cells.shape[0]:
+        low = cells.min(axis=0)[None, :]
+        return cells - low, low
+    low = np.zeros((n_batches, 3), dtype=np.int64)
+    seen = np.zeros(n_batches, dtype=bool)
+    seen[b] = True
+    low[seen] = np.iinfo(np.int64).max
+    np.minimum.at(low, b, cells)
+    return cells - low[b], low
+
+
+def _quantize_np(points: Any, grid_size: Any, depth: Any, batch: Any, cell_alignment: Any = "cloud"):
     """Validated numpy quantization: (grid, depth, grid_size, origin, batch or _EMPTY, kind)."""
-    pts, kind = to_numpy(points)
-    pts = check_points(pts, "points")
+    native, kind = to_numpy(points)
+    pts = check_points(native, "points")
     n = pts.shape[0]
+    alignment = _check_alignment(cell_alignment)
     if depth is not None:
         depth = _check_depth(depth)
     if grid_size is not None:
@@ -405,6 +456,11 @@ def _quantize_np(points: Any, grid_size: Any, depth: Any, batch: Any):
         raise ValueError(
             "grid_size and depth are both None; pass grid_size (the cell side in point units, e.g. 0.02) "
             "or depth (to fit the cloud's extent into 2**depth cells per axis)"
+        )
+    if alignment == "world" and grid_size is None:
+        raise ValueError(
+            "cell_alignment='world' aligns the cells to multiples of grid_size, so it needs one; pass grid_size "
+            "(e.g. 0.02, MT-PCR's) or use cell_alignment='cloud' to fit the extent into 2**depth cells"
         )
     if batch is None:
         b = _EMPTY
@@ -422,8 +478,12 @@ def _quantize_np(points: Any, grid_size: Any, depth: Any, batch: Any):
     extent = float((hi[present] - lo[present]).max())
     if grid_size is None:
         grid_size = extent / ((1 << depth) - 1) if extent > 0 else 1.0
-    # the largest cell index is reached at each cloud's maximum, by the same floating-point expression
-    top = float(np.floor((hi[present] - lo[present]) / grid_size).max())
+    if alignment == "world":
+        grid, low = _world_cells(native, pts, grid_size, b, n_batches)
+        top = float(grid.max())
+    else:
+        # the largest cell index is reached at each cloud's maximum, by the same floating-point expression
+        top = float(np.floor((hi[present] - lo[present]) / grid_size).max())
     needed = max(1, int(top).bit_length()) if top < 2.0**62 else 63
     if depth is None:
         if needed > MAX_DEPTH:
@@ -439,17 +499,31 @@ def _quantize_np(points: Any, grid_size: Any, depth: Any, batch: Any):
             + (f"increase depth to {needed}, " if needed <= MAX_DEPTH else "")
             + f"use grid_size >= {_ceil_sig(extent / ((1 << depth) - 1)):g}, or pass grid_size=None"
         )
+    if alignment == "world":
+        corner = low.astype(np.float64) * grid_size
+        origin = corner[0].copy() if batch is None else np.where(present[:, None], corner, np.nan)
+        return grid, depth, grid_size, origin, b, kind
     grid = np.empty((n, 3), dtype=np.int64)
     K.quantize_kernel(pts, b, lo, grid_size, grid)
     origin = lo[0].copy() if batch is None else np.where(present[:, None], lo, np.nan)
     return grid, depth, grid_size, origin, b, kind
 
 
-def quantize(points: Any, grid_size: float | None = None, depth: int | None = None, batch: Any = None) -> Quantization:
+def quantize(
+    points: Any,
+    grid_size: float | None = None,
+    depth: int | None = None,
+    batch: Any = None,
+    *,
+    cell_alignment: str = "cloud",
+) -> Quantization:
     """Quantize points to integer grid cells: ``grid = floor((points - origin) / grid_size)``.
 
     ``origin`` is the minimum of the points over the whole cloud, or per cloud when ``batch`` is given, so
-    every cloud starts at cell 0.
+    every cloud starts at cell 0. With ``cell_alignment="world"`` (MT-PCR's serializer) the cells are instead
+    ``floor(points / grid_size) - min(floor(points / grid_size))`` (per cloud), computed in the points'
+    floating dtype: the grid lines sit at the multiples of ``grid_size`` and ``origin`` is the corner
+    ``grid_size * min(floor(points / grid_size))``. The two alignments can put a point in different cells.
 
     Args:
         points: real coordinates, numpy array or torch tensor; NaN and inf are rejected.
@@ -458,6 +532,9 @@ def quantize(points: Any, grid_size: float | None = None, depth: int | None = No
         depth: None picks the smallest depth that holds the cells, ``max(1, bit_length(grid.max()))``. Given,
             it is checked that the cells fit (the error says which grid_size or depth would).
         batch: optional per-point cloud index (non-negative ints); one grid_size serves every cloud.
+        cell_alignment: ``"cloud"`` (cells start at each cloud's minimum, float64 arithmetic) or ``"world"``
+            (cells at the multiples of ``grid_size``, shifted to start at 0; needs a ``grid_size``); see
+            :data:`CELL_ALIGNMENTS`.
 
     Returns:
         :class:`Quantization` ``(grid, depth, grid_size, origin)``; ``grid`` and ``origin`` are the kind
@@ -472,7 +549,8 @@ def quantize(points: Any, grid_size: float | None = None, depth: int | None = No
     Raises:
         TypeError: non-numeric points or batch, bad grid_size/depth types.
         ValueError: wrong shape, NaN/inf, non-positive grid_size, cells that need more than ``depth`` (or 21)
-            levels, both grid_size and depth None.
+            levels, both grid_size and depth None, an unknown ``cell_alignment`` or ``"world"`` without a
+            grid_size.
 
     Example:
         >>> import numpy as np
@@ -480,8 +558,13 @@ def quantize(points: Any, grid_size: float | None = None, depth: int | None = No
         >>> q = quantize(np.array([[0.0, 0.0, 0.0], [0.05, 0.01, 0.1]]), grid_size=0.02)
         >>> q.grid.tolist(), q.depth
         ([[0, 0, 0], [2, 0, 5]], 3)
+        >>> pts = np.array([[0.03, 0.0, 0.0], [0.045, 0.0, 0.0]])
+        >>> quantize(pts, grid_size=0.02).grid[:, 0].tolist()  # cells [0.03, 0.05), ...: one cell
+        [0, 0]
+        >>> quantize(pts, grid_size=0.02, cell_alignment="world").grid[:, 0].tolist()  # [0.02, 0.04), [0.04, 0.06)
+        [0, 1]
     """
-    grid, depth, grid_size, origin, _, kind = _quantize_np(points, grid_size, depth, batch)
+    grid, depth, grid_size, origin, _, kind = _quantize_np(points, grid_size, depth, batch, cell_alignment)
     return Quantization(kind.wrap(grid), depth, grid_size, kind.wrap(origin))
 
 
@@ -519,6 +602,8 @@ def serialize(
     grid_size: float | None = None,
     depth: int | None = 16,
     batch: Any = None,
+    *,
+    cell_alignment: str = "cloud",
 ) -> Serialization:
     """Quantize points, encode them along one or several orders and sort them (stably).
 
@@ -531,10 +616,20 @@ def serialize(
         depth: curve depth, 1..21 (default 16), or None with a ``grid_size``.
         batch: optional per-point cloud index; codes carry it as a prefix so every cloud stays contiguous
             (cloud 0 first) in each order, and each cloud is quantized from its own minimum.
+        cell_alignment: ``"cloud"`` or ``"world"`` (MT-PCR: ``floor(p / grid_size) - min``), see
+            :func:`quantize`.
 
     Returns:
         :class:`Serialization`; the arrays are numpy for numpy input and int64 tensors on the input's
         device for tensor input. Sorting is stable: equal codes (points in one cell) keep their input order.
+
+    Note:
+        MT-PCR's serializer (Pointcept's) is ``cell_alignment="world"`` with ``depth=None`` (its depth is
+        ``bit_length(grid.max())``; pcreg never goes below 1, which changes no code since all cells are then
+        0) and sorts with ``torch.argsort``, which is not stable: the two orders can differ only among points
+        with equal codes, i.e. in one grid cell. torch's CUDA sort is stable above 32 elements (bitonic sort
+        up to 32), its CPU sort gives no tie guarantee. For ``"z"`` the codes do not depend on ``depth`` as
+        long as the cells fit, for the Hilbert orders they do.
 
     Shape:
         - points: (N, 3)
@@ -556,7 +651,7 @@ def serialize(
         True
     """
     orders = _check_orders(order)
-    grid, depth, grid_size, _, b, kind = _quantize_np(points, grid_size, depth, batch)
+    grid, depth, grid_size, _, b, kind = _quantize_np(points, grid_size, depth, batch, cell_alignment)
     _check_batch_budget(b, depth)
     n = grid.shape[0]
     k = len(orders)

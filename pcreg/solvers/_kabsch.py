@@ -8,7 +8,7 @@ import numpy as np
 
 from .._array import is_tensor
 from ..exceptions import DegenerateInputError
-from ..validation import check_points, check_same_device, check_weights
+from ..validation import check_bool, check_points, check_same_device, check_scalar, check_weights
 
 if TYPE_CHECKING:
     import torch
@@ -95,7 +95,8 @@ def _singular_values(x, w, xp):
     return sv.cpu().numpy().astype(np.float64), scale.cpu().numpy().astype(np.float64)
 
 
-def kabsch(source: Any, target: Any, weights: Any = None) -> np.ndarray | torch.Tensor:
+def kabsch(source: Any, target: Any, weights: Any = None, *, weight_eps: float = 0.0,
+           orthogonalize: bool = False) -> np.ndarray | torch.Tensor:
     """Weighted least-squares rigid transform ``T_target_source`` between paired points (Kabsch / Umeyama).
 
     Minimises ``sum_i w_i ||R source_i + t - target_i||^2`` over rotations ``R`` (det +1) and translations
@@ -116,6 +117,11 @@ def kabsch(source: Any, target: Any, weights: Any = None) -> np.ndarray | torch.
         target: target points.
         weights: non-negative weights, one per pair (None: all ones). Need not be normalised. A single (N,)
             vector applies to every batch item.
+        weight_eps: 0 (exact weighted centroids), or the weights are divided by ``sum + weight_eps`` and used
+            as they are (centroids ``sum_i w_i x_i``, slightly shrunk towards the origin): the form of CAST's and
+            MT-PCR's ``weighted_svd`` (``weight_eps=1e-5``).
+        orthogonalize: re-orthonormalise the columns of R by Gram-Schmidt, as the authors' code does at
+            inference (a no-op up to rounding).
 
     Returns:
         ``T_target_source`` with ``target ≈ source @ R.T + t``.
@@ -158,8 +164,10 @@ def kabsch(source: Any, target: Any, weights: Any = None) -> np.ndarray | torch.
             expected = f"({n},) or ({source.shape[0]}, {n})" if batched else f"({n},)"
             raise ValueError(f"weights must have shape {expected} to match source, got {tuple(weights.shape)}")
 
+    weight_eps = check_scalar(weight_eps, "weight_eps", min=0.0)
+    orthogonalize = check_bool(orthogonalize, "orthogonalize")
     if torch_mode:
-        return _kabsch_torch(source, target, weights, batched)
+        return _kabsch_torch(source, target, weights, batched, weight_eps, orthogonalize)
 
     src = source.reshape(-1, n, 3)
     tgt = target.reshape(-1, n, 3)
@@ -170,8 +178,37 @@ def kabsch(source: Any, target: Any, weights: Any = None) -> np.ndarray | torch.
     for x, name in ((src, "source"), (tgt, "target")):
         sv, scale = _singular_values(x, w, np)
         _raise_degenerate(_degeneracy(sv, scale, eps), name, batched, sv)
-    T = _kabsch_numpy(src, tgt, w)
+    if weight_eps == 0 and not orthogonalize:
+        T = _kabsch_numpy(src, tgt, w)
+        return T if batched else T[0]
+    if weight_eps > 0:  # the authors' form: weights / (sum + eps), used as they are
+        w = w / (w.sum(axis=1, keepdims=True) + weight_eps)
+        cs, ct = np.einsum("bn,bni->bi", w, src), np.einsum("bn,bni->bi", w, tgt)
+    else:
+        cs = np.einsum("bn,bni->bi", w, src) / w.sum(axis=1)[:, None]
+        ct = np.einsum("bn,bni->bi", w, tgt) / w.sum(axis=1)[:, None]
+    H = np.einsum("bni,bn,bnj->bij", src - cs[:, None, :], w, tgt - ct[:, None, :])
+    T = _transform_from_moments(cs, ct, H)
+    if orthogonalize:
+        T[:, :3, :3] = _gram_schmidt(T[:, :3, :3], np)
+        T[:, :3, 3] = ct - np.einsum("bij,bj->bi", T[:, :3, :3], cs)
     return T if batched else T[0]
+
+
+def _gram_schmidt(R, xp):
+    """Columns of R (B, 3, 3) re-orthonormalised in order (the authors' inference step)."""
+    norm = (lambda v: xp.linalg.norm(v, axis=-1, keepdims=True)) if xp is np else \
+        (lambda v: xp.linalg.norm(v, dim=-1, keepdim=True))
+    c0, c1, c2 = R[..., 0], R[..., 1], R[..., 2]
+    r0 = c0 / norm(c0)
+    r1 = c1 - (c1 * r0).sum(-1, keepdims=True) * r0 if xp is np else c1 - (c1 * r0).sum(-1, keepdim=True) * r0
+    r1 = r1 / norm(r1)
+    if xp is np:
+        r2 = c2 - (c2 * r0).sum(-1, keepdims=True) * r0 - (c2 * r1).sum(-1, keepdims=True) * r1
+    else:
+        r2 = c2 - (c2 * r0).sum(-1, keepdim=True) * r0 - (c2 * r1).sum(-1, keepdim=True) * r1
+    r2 = r2 / norm(r2)
+    return xp.stack([r0, r1, r2], -1)
 
 
 def _check_weight_support(positive: np.ndarray, batched: bool) -> None:
@@ -186,7 +223,7 @@ def _check_weight_support(positive: np.ndarray, batched: bool) -> None:
         )
 
 
-def _kabsch_torch(source, target, weights, batched: bool):
+def _kabsch_torch(source, target, weights, batched: bool, weight_eps: float = 0.0, orthogonalize: bool = False):
     import torch
 
     def out_dtype(*xs):
@@ -215,9 +252,14 @@ def _kabsch_torch(source, target, weights, batched: bool):
             sv, scale = _singular_values(x.detach(), w.detach(), torch)
             _raise_degenerate(_degeneracy(sv, scale, in_eps), name, batched, sv)
 
-    wsum = w.sum(-1)
-    cs = (w[..., None] * src).sum(-2) / wsum[:, None]
-    ct = (w[..., None] * tgt).sum(-2) / wsum[:, None]
+    if weight_eps > 0:  # the authors' form: weights / (sum + eps), used as they are
+        w = w / (w.sum(-1, keepdim=True) + weight_eps)
+        cs = (w[..., None] * src).sum(-2)
+        ct = (w[..., None] * tgt).sum(-2)
+    else:
+        wsum = w.sum(-1)
+        cs = (w[..., None] * src).sum(-2) / wsum[:, None]
+        ct = (w[..., None] * tgt).sum(-2) / wsum[:, None]
     xs = src - cs[:, None, :]
     xt = tgt - ct[:, None, :]
     H = torch.einsum("bni,bn,bnj->bij", xs, w, xt)
@@ -228,6 +270,8 @@ def _kabsch_torch(source, target, weights, batched: bool):
         d = torch.where(torch.linalg.det(V @ Ut) < 0, -1.0, 1.0).to(torch.float64)
     D = torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1)
     R = (V * D[:, None, :]) @ Ut
+    if orthogonalize:
+        R = _gram_schmidt(R, torch)
     t = ct - (R @ cs[..., None])[..., 0]
     top = torch.cat([R, t[..., None]], -1)
     bottom = torch.zeros((B, 1, 4), dtype=torch.float64, device=device)

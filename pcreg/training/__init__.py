@@ -1,5 +1,7 @@
 """Training MT-PCR: the loop behind :meth:`pcreg.registration.MTPCRRegistrator.fit`.
 
+- :class:`~pcreg.training.recipe.TrainingRecipe`: the schedule, loss and augmentation (presets in
+  :data:`~pcreg.training.recipe.RECIPES`, one per network preset).
 - :class:`~pcreg.training.loop.Trainer`: AdamW + StepLR, gradient clipping, teacher-forced first epochs,
   progress bars, validation recall, atomic checkpoints, exact resume, DistributedDataParallel under torchrun.
 - :func:`~pcreg.training.checkpoint.save_checkpoint` / :func:`~pcreg.training.checkpoint.load_checkpoint`:
@@ -11,7 +13,8 @@ Importing this package imports torch.
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .distributed import init_distributed
-from .loop import CHECKPOINT_NAME, VALIDATION_RTE_VOXELS, Trainer, TrainingState
+from .loop import CHECKPOINT_NAME, VALIDATION_RTE_VOXELS, Trainer, TrainingState, as_recipe
+from .recipe import AUGMENTATIONS, RECIPES, TrainingRecipe
 
-__all__ = ["Trainer", "TrainingState", "CHECKPOINT_NAME", "VALIDATION_RTE_VOXELS", "save_checkpoint",
-           "load_checkpoint", "init_distributed"]
+__all__ = ["Trainer", "TrainingState", "TrainingRecipe", "RECIPES", "AUGMENTATIONS", "as_recipe", "CHECKPOINT_NAME",
+           "VALIDATION_RTE_VOXELS", "save_checkpoint", "load_checkpoint", "init_distributed"]

@@ -14,6 +14,7 @@ checkpoints.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -26,17 +27,21 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..losses import LOSS_TERMS, MTPCRLoss
+from ..losses import LOSS_TERMS, LossConfig, MTPCRLoss
 from ..metrics import rotation_error, translation_error
 from ..validation import check_bool
 from .checkpoint import load_checkpoint, save_checkpoint
+from .recipe import TrainingRecipe
 
-__all__ = ["Trainer", "TrainingState", "CHECKPOINT_NAME", "VALIDATION_RTE_VOXELS"]
+__all__ = ["Trainer", "TrainingState", "CHECKPOINT_NAME", "VALIDATION_RTE_VOXELS", "as_recipe"]
 
 logger = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "last.pt"
 """File name of the rolling checkpoint inside ``checkpoint_dir``."""
+
+CHECKPOINT_FORMAT = "pcreg-mtpcr-checkpoint-2"
+"""Format tag of the checkpoints written now (a configuration tree and a recipe; format 1 still loads)."""
 
 VALIDATION_RTE_VOXELS = 12.0
 """Default validation translation threshold in input voxels (3DMatch's 0.3 m at 2.5 cm voxels)."""
@@ -98,18 +103,12 @@ class Trainer:
 
     Args:
         model: the network (trained in place).
-        epochs: number of epochs.
-        lr: AdamW learning rate (CAST: 1e-4).
-        weight_decay: AdamW weight decay (1e-4).
-        lr_step: epochs between learning-rate decays (StepLR; CAST: 5).
-        lr_gamma: decay factor (0.9).
-        grad_clip: gradient-norm clip (0.5).
-        pretrain_epochs: first epochs trained with teacher-forced coarse matching and without the pose loss
-            (None: the config's ``pretrain_feat_epochs``).
+        recipe: the :class:`~pcreg.training.TrainingRecipe` (schedule, loss, teacher forcing), a name of
+            :data:`~pcreg.training.RECIPES`, or a dict of its fields; None: ``TrainingRecipe()``. Its
+            ``augmentation`` is applied by the caller (:class:`~pcreg.registration.MTPCRRegistrator`), not here.
         checkpoint_dir: folder of the rolling checkpoint ``last.pt`` (None: no checkpoints, no resume).
         checkpoint_every: steps between checkpoints.
         max_time: stop (with a checkpoint) after this many seconds; ``fit(resume=True)`` continues.
-        max_steps_per_epoch: use at most this many pairs per epoch (None: all).
         validation_rre: rotation threshold of the validation recall, degrees.
         validation_rte: translation threshold of the validation recall, input units (None: 12 voxels).
         random_state: integer seed of the data order and of every step.
@@ -117,9 +116,11 @@ class Trainer:
         on_epoch_end: optional callback ``f(trainer, record)`` after each epoch (rank 0).
 
     Attributes:
+        recipe: the :class:`~pcreg.training.TrainingRecipe` in use.
         state: the :class:`TrainingState` (saved in every checkpoint).
         stopped_early: True when the last :meth:`fit` stopped on ``max_time``.
-        optimizer: the AdamW optimizer. scheduler: the StepLR schedule (stepped once per epoch).
+        optimizer: the AdamW optimizer. scheduler: the StepLR schedule (stepped at each epoch's end, and
+            every ``recipe.lr_step_iterations`` iterations when set).
 
     Shape:
         Training pairs: ``source`` (N, 3), ``target`` (M, 3), ``T_target_source`` (4, 4), in the network's
@@ -138,8 +139,8 @@ class Trainer:
         >>> pairs = [RegistrationPair(pts, apply_transform(pts, T), T)]
         >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
         <torch._C.Generator object at ...>
-        >>> model = MTPCR(MTPCRConfig.preset("cpu-small", max_points=800, num_blocks=1, orders=("z",)))
-        >>> history = Trainer(model, epochs=1, verbose=0).fit(pairs)
+        >>> cfg = MTPCRConfig.preset("cpu-small", backbone__max_points=800, coarse__num_blocks=1, coarse__orders=("z",))
+        >>> history = Trainer(MTPCR(cfg), TrainingRecipe.preset("cpu-small", epochs=1), verbose=0).fit(pairs)
         >>> sorted(history[0])[:3]
         ['coarse', 'correspondence', 'descriptor']
     """
@@ -147,18 +148,11 @@ class Trainer:
     def __init__(
         self,
         model: nn.Module,
+        recipe: TrainingRecipe | str | dict | None = None,
         *,
-        epochs: int = 10,
-        lr: float = 1e-4,
-        weight_decay: float = 1e-4,
-        lr_step: int = 5,
-        lr_gamma: float = 0.9,
-        grad_clip: float = 0.5,
-        pretrain_epochs: int | None = None,
         checkpoint_dir: str | Path | None = None,
         checkpoint_every: int = 200,
         max_time: float | None = None,
-        max_steps_per_epoch: int | None = None,
         validation_rre: float = 15.0,
         validation_rte: float | None = None,
         random_state: int = 0,
@@ -169,28 +163,21 @@ class Trainer:
 
         self.model = model
         self.config = model.config
-        self.epochs = check_scalar(epochs, "epochs", kind=int, min=0)
-        self.lr = check_scalar(lr, "lr", min=0.0, include_min=False)
-        self.weight_decay = check_scalar(weight_decay, "weight_decay", min=0.0)
-        self.lr_step = check_scalar(lr_step, "lr_step", kind=int, min=1)
-        self.lr_gamma = check_scalar(lr_gamma, "lr_gamma", min=0.0, include_min=False, max=1.0)
-        self.grad_clip = check_scalar(grad_clip, "grad_clip", min=0.0, include_min=False)
-        self.pretrain_epochs = (self.config.pretrain_feat_epochs if pretrain_epochs is None
-                                else check_scalar(pretrain_epochs, "pretrain_epochs", kind=int, min=0))
+        self.recipe = as_recipe(recipe)
         self.checkpoint_dir = None if checkpoint_dir is None else Path(checkpoint_dir)
         self.checkpoint_every = check_scalar(checkpoint_every, "checkpoint_every", kind=int, min=1)
         self.max_time = check_scalar(max_time, "max_time", min=0.0, include_min=False, allow_none=True)
-        self.max_steps_per_epoch = check_scalar(max_steps_per_epoch, "max_steps_per_epoch", kind=int, min=1,
-                                                allow_none=True)
         self.validation_rre = check_scalar(validation_rre, "validation_rre", min=0.0, include_min=False)
         self.validation_rte = (VALIDATION_RTE_VOXELS * self.config.voxel_size if validation_rte is None
                                else check_scalar(validation_rte, "validation_rte", min=0.0, include_min=False))
         self.random_state = check_scalar(random_state, "random_state", kind=int, min=0)
         self.verbose = verbose
         self.on_epoch_end = on_epoch_end
-        self.criterion = MTPCRLoss(self.config.loss)
-        self.optimizer = torch.optim.AdamW(model.parameters(), lr=self.lr, weight_decay=self.weight_decay)
-        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=self.lr_step, gamma=self.lr_gamma)
+        r = self.recipe
+        loss = dataclasses.replace(LossConfig.preset(r.loss), use_overlap_head=self.config.coarse.use_overlap_head)
+        self.criterion = MTPCRLoss(loss)
+        self.optimizer = torch.optim.AdamW(model.parameters(), lr=r.lr, weight_decay=r.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=r.lr_step, gamma=r.lr_gamma)
         self.state = TrainingState()
         self.stopped_early = False
 
@@ -201,16 +188,12 @@ class Trainer:
         """The rolling checkpoint file, or None without ``checkpoint_dir``."""
         return None if self.checkpoint_dir is None else self.checkpoint_dir / CHECKPOINT_NAME
 
-    def _recipe(self) -> dict[str, Any]:
-        return {"epochs": self.epochs, "lr": self.lr, "weight_decay": self.weight_decay, "lr_step": self.lr_step,
-                "lr_gamma": self.lr_gamma, "grad_clip": self.grad_clip, "pretrain_epochs": self.pretrain_epochs,
-                "random_state": self.random_state, "max_steps_per_epoch": self.max_steps_per_epoch}
-
     def save(self) -> Path | None:
         """Write the checkpoint now (rank 0 only); returns its path."""
         if self.checkpoint_path is None or _distributed()[0] != 0:
             return None
-        state = {"format": "pcreg-mtpcr-checkpoint-1", "config": self.config.to_dict(), "recipe": self._recipe(),
+        state = {"format": CHECKPOINT_FORMAT, "config": self.config.to_dict(), "recipe": self.recipe.to_dict(),
+                 "random_state": self.random_state,
                  "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                  "scheduler": self.scheduler.state_dict(), "state": self.state.to_dict()}
         return save_checkpoint(state, self.checkpoint_path)
@@ -223,21 +206,17 @@ class Trainer:
             logger.info("no checkpoint at %s: starting a new run", path)
             return
         ckpt = load_checkpoint(path)
+        saved_config, saved_recipe, saved_seed = _checkpoint_settings(ckpt)
         mine = self.config.training_fields()
-        try:  # fields added since the checkpoint was written take their defaults; inference-only ones may differ
-            saved = type(self.config).from_dict(ckpt.get("config") or {}).training_fields()
-        except (TypeError, ValueError):
-            saved = {}
+        saved = {} if saved_config is None else saved_config.training_fields()
         if saved != mine:
-            diff = sorted(k for k in mine if saved.get(k) != mine[k]) if saved else "unreadable"
+            diff = sorted(_differences(saved, mine)) if saved else "unreadable"
             raise ValueError(f"the checkpoint {str(path)!r} was written for another model configuration "
                              f"(differs in {diff}); use the same config (or another checkpoint_dir)")
-        recipe = dict(ckpt.get("recipe", {}))
-        mine = self._recipe()
-        recipe.pop("epochs", None)
-        mine.pop("epochs", None)
-        if recipe != mine:
-            diff = sorted(k for k in mine if recipe.get(k) != mine[k])
+        theirs, ours = saved_recipe.resume_fields(), self.recipe.resume_fields()
+        if theirs != ours or saved_seed != self.random_state:
+            diff = sorted(k for k in ours if theirs.get(k) != ours[k]) + (
+                ["random_state"] if saved_seed != self.random_state else [])
             raise ValueError(f"the checkpoint {str(path)!r} was written with other training settings ({diff}); "
                              "resume with the same ones (epochs may grow)")
         self.model.load_state_dict(ckpt["model"])
@@ -272,7 +251,8 @@ class Trainer:
         else:
             raise ValueError(f"{_MAX_SKIPS} consecutive training pairs could not be prepared (last error: "
                              f"{last_error}); check the data scale against voxel_size={self.config.voxel_size}")
-        mask = self.model.teacher_mask(inputs, T) if teacher else None
+        mask = self.model.teacher_mask(inputs, T, sigma_r=self.criterion.config.sigma_r,
+                                       threshold=self.recipe.overlap_threshold) if teacher else None
         self.model.train()
         device = inputs.target_nodes.device
         with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
@@ -287,7 +267,7 @@ class Trainer:
 
             dist.all_reduce(finite, op=dist.ReduceOp.MIN)
         if finite.item() > 0:
-            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.grad_clip)
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.recipe.grad_clip)
             self.optimizer.step()
         else:
             logger.warning("non-finite loss at step %d: step skipped", st.global_step)
@@ -364,7 +344,7 @@ class Trainer:
             net = DistributedDataParallel(net, find_unused_parameters=True)
         start = time.perf_counter()
         st = self.state
-        while st.epoch < self.epochs:
+        while st.epoch < self.recipe.epochs:
             if hasattr(train, "set_epoch"):
                 train.set_epoch(st.epoch)
             order = np.random.default_rng(_seed(self.random_state, st.epoch)).permutation(len(train))
@@ -372,14 +352,14 @@ class Trainer:
             if per_rank == 0:
                 raise ValueError(f"{len(train)} training pairs cannot be split over {world} processes")
             mine = order[: per_rank * world][rank::world] if world > 1 else order
-            if self.max_steps_per_epoch is not None:
-                mine = mine[: self.max_steps_per_epoch]
-            teacher = st.epoch < self.pretrain_epochs
+            if self.recipe.max_steps_per_epoch is not None:
+                mine = mine[: self.recipe.max_steps_per_epoch]
+            teacher = st.epoch < self.recipe.pretrain_epochs
             bar = None
             if self.verbose and rank == 0:
                 from tqdm.auto import tqdm
 
-                bar = tqdm(total=len(mine), initial=st.position, desc=f"epoch {st.epoch + 1}/{self.epochs}",
+                bar = tqdm(total=len(mine), initial=st.position, desc=f"epoch {st.epoch + 1}/{self.recipe.epochs}",
                            unit="pair", leave=False)
             while st.position < len(mine):
                 t_step = time.perf_counter()
@@ -394,6 +374,9 @@ class Trainer:
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(loss=f"{terms['total']:.3f}", teacher=teacher)
+                every = self.recipe.lr_step_iterations
+                if every is not None and st.position % every == 0:  # the authors' extra step within an epoch
+                    self.scheduler.step()
                 if st.global_step % self.checkpoint_every == 0:
                     self.save()
                 if self._out_of_time(start, world):
@@ -424,3 +407,60 @@ class Trainer:
                 self.on_epoch_end(self, record)
             self.save()
         return st.history
+
+
+def as_recipe(recipe: Any) -> TrainingRecipe:
+    """A :class:`TrainingRecipe` from a recipe, a name of :data:`RECIPES`, a dict of fields, or None (defaults).
+
+    Raises:
+        TypeError: any other kind of value.
+    """
+    if recipe is None:
+        return TrainingRecipe()
+    if isinstance(recipe, TrainingRecipe):
+        return recipe
+    if isinstance(recipe, str):
+        return TrainingRecipe.preset(recipe)
+    if isinstance(recipe, dict):
+        return TrainingRecipe.from_dict(recipe)
+    raise TypeError(f"recipe must be a TrainingRecipe, a recipe name or a dict of its fields, got "
+                    f"{type(recipe).__name__}")
+
+
+def _differences(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
+    out = []
+    for k in sorted(set(a) | set(b)):
+        x, y = a.get(k), b.get(k)
+        if isinstance(x, dict) and isinstance(y, dict):
+            out += _differences(x, y, f"{prefix}{k}.")
+        elif x != y:
+            out.append(prefix + k)
+    return out
+
+
+def _checkpoint_settings(ckpt: dict[str, Any]) -> tuple[Any, TrainingRecipe, int | None]:
+    """The model configuration (None when unreadable), recipe and seed a checkpoint was written with.
+
+    Checkpoints of format 1 hold the flat configuration and a recipe dict with the Trainer's former
+    arguments; they are converted (their loss name, teacher-forcing threshold and pre-training epochs came
+    from the flat configuration).
+    """
+    from ..models.config import MTPCRConfig, is_legacy_config, legacy_config
+
+    raw = ckpt.get("config") or {}
+    recipe = dict(ckpt.get("recipe") or {})
+    try:
+        if is_legacy_config(raw):
+            config, from_config = legacy_config(raw)
+        else:
+            config, from_config = MTPCRConfig.from_dict(raw), {}
+    except (TypeError, ValueError):
+        config, from_config = None, {}
+    if ckpt.get("format") == CHECKPOINT_FORMAT:
+        seed = ckpt.get("random_state")
+        return config, TrainingRecipe.from_dict(recipe), seed
+    seed = recipe.pop("random_state", None)
+    if recipe.get("pretrain_epochs") is None:
+        recipe.pop("pretrain_epochs", None)
+    fields = {**from_config, **recipe}
+    return config, TrainingRecipe(**{k: v for k, v in fields.items() if k in TrainingRecipe.field_names()}), seed

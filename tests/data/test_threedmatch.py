@@ -338,3 +338,78 @@ def test_generator_random_state(geo_root):
     b = ThreeDMatchPairs(root, "3DMatch", max_points=50, random_state=np.random.default_rng(1))
     assert a.seed == b.seed
     np.testing.assert_array_equal(a[0].target, b[0].target)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# named pair lists and scene selection
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_pair_list_values():
+    from pcreg.data.threedmatch import THREEDMATCH_PAIR_LISTS
+
+    assert set(THREEDMATCH_PAIR_LISTS) == {"cast", "mtpcr"}
+    cast, mtpcr = THREEDMATCH_PAIR_LISTS["cast"], THREEDMATCH_PAIR_LISTS["mtpcr"]
+    # the counts of the authors' data/3dmatch_list/benchmark files: (pairs, non-consecutive pairs)
+    assert cast.num_pairs == {"3DMatch": (1623, 1279), "3DLoMatch": (1781, 1726)}
+    assert mtpcr.num_pairs == {"3DMatch": (1117, 830), "3DLoMatch": (1781, 1726)}
+    assert not mtpcr.keeps("3DMatch", "7-scenes-redkitchen") and mtpcr.keeps("3DMatch", "sun3d-home_at")
+    assert mtpcr.keeps("3DLoMatch", "7-scenes-redkitchen") and cast.keeps("3DMatch", "7-scenes-redkitchen")
+
+
+@pytest.mark.parametrize("fixture", ["geo_root", "raw_root"])
+def test_mtpcr_pair_list_leaves_out_redkitchen_on_3dmatch(request, fixture):
+    root, _ = request.getfixturevalue(fixture)
+    with pytest.warns(UserWarning, match=r"pair_list='mtpcr' has 1117 pairs on 3DMatch, but .* gives 1"):
+        pairs = ThreeDMatchPairs(root, "3DMatch", pair_list="mtpcr")
+    assert [m["name"] for m in pairs.metadata] == ["sun3d-home_at:0-2"]
+    assert pairs.scenes == ("sun3d-home_at",) and pairs.pair_list == "mtpcr" and pairs.benchmark_name == "3DMatch"
+    assert "pair_list='mtpcr'" in repr(pairs)
+    with pytest.warns(UserWarning, match="has 830 non-consecutive pairs"):
+        assert len(ThreeDMatchPairs(root, "3DMatch", pair_list="mtpcr", non_consecutive=True)) == 1
+    with pytest.warns(UserWarning, match="has 1279 non-consecutive pairs on 3DMatch, but .* gives 3"):
+        cast = ThreeDMatchPairs(root, "3DMatch", pair_list="cast", non_consecutive=True)
+    assert cast.scenes == tuple(SCENES) and len(cast) == 3
+
+
+def test_mtpcr_pair_list_keeps_every_3dlomatch_scene(predator_root):
+    root, _ = predator_root
+    with pytest.warns(UserWarning, match="1781 pairs on 3DLoMatch"):
+        pairs = ThreeDMatchPairs(root, "3DLoMatch", pair_list="mtpcr")
+    assert len(pairs) == 4 and pairs.benchmark_name == "3DLoMatch"
+    with pytest.warns(UserWarning, match="3DLoMatch"):  # the benchmark named by its pickle
+        assert ThreeDMatchPairs(root, root / "3DLoMatch.pkl", layout="predator", pair_list="mtpcr").benchmark_name \
+            == "3DLoMatch"
+
+
+def test_scenes_selection(raw_root):
+    root, _ = raw_root
+    pairs = ThreeDMatchPairs(root, "3DMatch", scenes=["sun3d-home_at"])
+    assert [m["name"] for m in pairs.metadata] == ["sun3d-home_at:0-2"] and pairs.scene_selection == ("sun3d-home_at",)
+    assert len(ThreeDMatchPairs(root, "3DMatch", scenes=("7-scenes-redkitchen",), non_consecutive=True)) == 2
+    with pytest.raises(ValueError, match=r"scenes \['nowhere'\] are not in .*its scenes are"):
+        ThreeDMatchPairs(root, "3DMatch", scenes=["nowhere"])
+    with pytest.raises(ValueError, match="leaves no pair"):
+        ThreeDMatchPairs(root, "3DMatch", scenes=["7-scenes-redkitchen"], pair_list="mtpcr")
+    with pytest.raises(TypeError, match=r"scenes=\['sun3d-home_at'\]"):
+        ThreeDMatchPairs(root, "3DMatch", scenes="sun3d-home_at")
+    with pytest.raises(ValueError, match="scenes is empty"):
+        ThreeDMatchPairs(root, "3DMatch", scenes=[])
+    with pytest.raises(TypeError, match="scene names"):
+        ThreeDMatchPairs(root, "3DMatch", scenes=[1])
+
+
+def test_bad_pair_list(geo_root):
+    root, _ = geo_root
+    with pytest.raises(ValueError, match="pair_list must be one of 'cast', 'mtpcr'; got 'fcgf'"):
+        ThreeDMatchPairs(root, "3DMatch", pair_list="fcgf")
+    with pytest.raises(TypeError, match="pair_list must be None or a name"):
+        ThreeDMatchPairs(root, "3DMatch", pair_list=1)
+
+
+def test_pair_list_needs_a_test_benchmark(predator_root):
+    root, _ = predator_root
+    os.rename(root / "3DLoMatch.pkl", root / "val_info.pkl")
+    with pytest.raises(ValueError, match="benchmark 'val' is neither"):
+        ThreeDMatchPairs(root, "val", pair_list="cast")
+    assert ThreeDMatchPairs(root, "val").benchmark_name is None

@@ -8,10 +8,10 @@ import torch
 
 from pcreg.data import load_lidar_pair
 from pcreg.geometry import apply_transform, random_transform
-from pcreg.models import CONFIG_PRESETS, MTPCR, MTPCRConfig, MTPCRInputs, MTPCROutput
-from pcreg.models.mtpcr import KEYPOINT_NODE_RADIUS_3DMATCH, KEYPOINT_NODE_RADIUS_KITTI
+from pcreg.models import PRESETS, MTPCR, MTPCRConfig, MTPCRInputs, MTPCROutput
+from pcreg.models.config import KEYPOINT_NODE_RADIUS_3DMATCH, KEYPOINT_NODE_RADIUS_KITTI
 
-SMALL = dict(max_points=1500, num_blocks=2, orders=("z", "z"))
+SMALL = dict(backbone__max_points=1500, coarse__num_blocks=2, coarse__orders=("z", "z"))
 
 
 def _toy_pair(seed=0, n=2500, scale=20.0):
@@ -31,7 +31,7 @@ def _toy_pair(seed=0, n=2500, scale=20.0):
 def lidar_output():
     torch.manual_seed(0)
     pair = load_lidar_pair()
-    model = MTPCR(MTPCRConfig.preset("cpu-small", max_points=3000)).eval()
+    model = MTPCR(MTPCRConfig.preset("cpu-small", backbone__max_points=3000)).eval()
     with torch.no_grad():
         inputs = model.preprocess(pair.source, pair.target)
         return inputs, model(inputs)
@@ -91,27 +91,30 @@ def test_forward_is_deterministic():
 
 
 @pytest.mark.parametrize("changes", [
-    dict(block="hybrid", cross_attention="linear"),
-    dict(block="mamba"),
-    dict(block="transformer"),
-    dict(block="geometric"),
-    dict(orders=("hilbert", "xyz")),
-    dict(orders=("z-trans", "hilbert-trans"), order_indicator=True),
-    dict(depth=10, serialization_grid=None),
-    dict(seed_criterion="below", use_overlap_head=False),
+    dict(coarse__block="hybrid", coarse__cross_attention="linear"),
+    dict(coarse__block="mamba"),
+    dict(coarse__block="transformer"),
+    dict(coarse__block="geometric"),
+    dict(coarse__orders=("hilbert", "xyz")),
+    dict(coarse__orders=("z-trans", "hilbert-trans"), coarse__order_indicator=True),
+    dict(coarse__depth=10, coarse__grid_size=None),
+    dict(coarse__seed_criterion="below", coarse__use_overlap_head=False),
+    dict(inference__pose="svd", keypoints__detach_filter_inputs=True),
+    dict(inference__pose="ransac", fine__compose="refine", fine__svd_eps=1e-5),
 ])
 def test_ablation_switches_build_and_run(changes):
     src, tgt, _ = _toy_pair(seed=2, n=1500)
     torch.manual_seed(0)
-    model = MTPCR(MTPCRConfig.preset("cpu-small", **{**SMALL, "max_points": 1000, **changes})).eval()
+    model = MTPCR(MTPCRConfig.preset("cpu-small", **{**SMALL, "backbone__max_points": 1000, **changes})).eval()
     with torch.no_grad():
         out = model(model.preprocess(src, tgt))
     assert out.transform.shape == (4, 4) and torch.isfinite(out.transform).all()
-    assert (out.target_overlap is None) == (not model.config.use_overlap_head)
+    assert (out.target_overlap is None) == (not model.config.coarse.use_overlap_head)
 
 
 def test_order_indicator_and_orders_reach_the_mamba_layers():
-    model = MTPCR(MTPCRConfig.preset("cpu-small", orders=("z", "hilbert", "xyz"), order_indicator=True))
+    model = MTPCR(MTPCRConfig.preset("cpu-small", coarse__orders=("z", "hilbert", "xyz"),
+                                   coarse__order_indicator=True))
     encoders = [blk.self_stage for blk in model.coarse.superpoint_stack.blocks]
     assert [e.orders for e in encoders] == [("z",), ("hilbert",), ("xyz",)]
     assert all(e.order_indicator for e in encoders)
@@ -120,40 +123,44 @@ def test_order_indicator_and_orders_reach_the_mamba_layers():
 
 
 def test_presets_match_the_method():
-    d3, kitti = CONFIG_PRESETS["3dmatch"], CONFIG_PRESETS["kitti"]
+    d3, kitti = PRESETS["pcreg-3dmatch"], PRESETS["pcreg-kitti"]
     assert d3.backbone.voxel_size == 0.025 and kitti.backbone.voxel_size == 0.3
-    assert d3.keypoint_node_radius == pytest.approx(0.316, abs=1e-3) == KEYPOINT_NODE_RADIUS_3DMATCH
-    assert kitti.keypoint_node_radius == pytest.approx(1.342, abs=1e-3) == KEYPOINT_NODE_RADIUS_KITTI
-    assert (d3.sigma_c, kitti.sigma_c, d3.patch_k, kitti.patch_k) == (0.15, 1.8, 16, 24)
-    assert (d3.local_matching_radius, kitti.local_matching_radius) == (0.15, 0.75)
-    assert d3.use_overlap_head and not kitti.use_overlap_head
-    assert d3.orders == ("z", "z", "z") and not d3.order_indicator and d3.block == "hybrid"
-    assert (d3.hidden_dim, d3.num_heads, d3.num_blocks, d3.num_seeds, d3.spot_k) == (128, 4, 3, 48, 12)
+    assert d3.keypoints.node_radius == pytest.approx(0.316, abs=1e-3) == KEYPOINT_NODE_RADIUS_3DMATCH
+    assert kitti.keypoints.node_radius == pytest.approx(1.342, abs=1e-3) == KEYPOINT_NODE_RADIUS_KITTI
+    assert (d3.coarse.sigma_c, kitti.coarse.sigma_c, d3.keypoints.patch_k, kitti.keypoints.patch_k) == (0.15, 1.8, 16, 24)
+    assert (d3.fine.local_matching_radius, kitti.fine.local_matching_radius) == (0.15, 0.75)
+    assert d3.coarse.use_overlap_head and not kitti.coarse.use_overlap_head
+    c = d3.coarse
+    assert c.orders == ("z", "z", "z") and not c.order_indicator and c.block == "hybrid"
+    assert (c.d_model, c.num_heads, c.num_blocks, c.num_seeds, c.spot_k) == (128, 4, 3, 48, 12)
 
 
 def test_full_size_presets_build():
-    for name in ("3dmatch", "kitti"):
+    for name in ("pcreg-3dmatch", "pcreg-kitti"):
         model = MTPCR(name)
-        assert model.backbone.widths[-1] == (1024 if name == "3dmatch" else 2048)
+        assert model.backbone.widths[-1] == (1024 if name == "pcreg-3dmatch" else 2048)
 
 
 def test_config_json_round_trip():
-    cfg = MTPCRConfig.preset("cpu-small", orders=("z", "hilbert", "z"))
+    cfg = MTPCRConfig.preset("cpu-small", coarse__orders=("z", "hilbert", "z"))
     again = MTPCRConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
     assert again == cfg
 
 
 @pytest.mark.parametrize("changes, match", [
-    (dict(block="attention"), "block"),
-    (dict(orders=("zz",)), "orders"),
-    (dict(cross_attention="sparse"), "cross_attention"),
-    (dict(hidden_dim=30), "num_heads"),
-    (dict(local_matching_radius=0.0), "local_matching_radius"),
-    (dict(seed_criterion="middle"), "seed_criterion"),
-    (dict(max_points=3), "max_points"),
-    (dict(pose_hypotheses=-1), "pose_hypotheses"),
-    (dict(hypothesis_neighbors=2), "hypothesis_neighbors"),
+    (dict(coarse__block="attention"), "block"),
+    (dict(coarse__orders=("zz",)), "orders"),
+    (dict(coarse__cross_attention="sparse"), "cross_attention"),
+    (dict(coarse__d_model=30), "num_heads"),
+    (dict(fine__local_matching_radius=0.0), "local_matching_radius"),
+    (dict(coarse__seed_criterion="middle"), "seed_criterion"),
+    (dict(backbone__max_points=3), "max_points"),
+    (dict(inference__num_hypotheses=0), "num_hypotheses"),
+    (dict(inference__hypothesis_neighbors=2), "hypothesis_neighbors"),
+    (dict(inference__pose="icp"), "pose"),
+    (dict(fine__compose="after"), "compose"),
     (dict(bogus=1), "bogus"),
+    (dict(coarse__bogus=1), "bogus"),
 ])
 def test_bad_configs_name_the_field(changes, match):
     with pytest.raises(ValueError, match=match):
@@ -163,8 +170,8 @@ def test_bad_configs_name_the_field(changes, match):
 @pytest.mark.parametrize("field", ["order_indicator", "use_overlap_head"])
 def test_config_flags_must_be_bool(field):
     with pytest.raises(TypeError, match=f"{field} must be True or False"):
-        MTPCRConfig.preset("cpu-small", **{field: "no"})
-    assert getattr(MTPCRConfig.preset("cpu-small", **{field: np.bool_(False)}), field) is False
+        MTPCRConfig.preset("cpu-small", **{f"coarse__{field}": "no"})
+    assert getattr(MTPCRConfig.preset("cpu-small", **{f"coarse__{field}": np.bool_(False)}).coarse, field) is False
 
 
 def test_bad_inputs():
@@ -188,7 +195,7 @@ def test_teacher_forcing_keeps_only_true_coarse_pairs():
     torch.manual_seed(0)
     model = MTPCR(MTPCRConfig.preset("cpu-small", **SMALL)).eval()
     inputs = model.preprocess(src, tgt)
-    mask = model.teacher_mask(inputs, T)
+    mask = model.teacher_mask(inputs, T, sigma_r=1.2, threshold=0.2)
     assert mask.shape == (len(inputs.target_nodes), len(inputs.source_nodes)) and bool(mask.any())
     with torch.no_grad():
         out = model(inputs, coarse_mask=mask)
@@ -202,9 +209,9 @@ def test_a_few_training_steps_decrease_the_loss_on_a_pair():
     src, tgt, T = _toy_pair(seed=4, n=2000)
     torch.manual_seed(0)
     model = MTPCR(MTPCRConfig.preset("cpu-small", **SMALL))
-    criterion = MTPCRLoss(model.config.loss)
+    criterion = MTPCRLoss("cpu-small")
     inputs = model.preprocess(src, tgt)
-    mask = model.teacher_mask(inputs, T)
+    mask = model.teacher_mask(inputs, T, sigma_r=criterion.config.sigma_r, threshold=0.2)
     T_t = torch.as_tensor(T, dtype=torch.float32)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     losses = []
@@ -236,12 +243,12 @@ def test_forward_on_a_synthetic_scene_pair():
     assert out.coarse_correspondences.shape[0] > 0
     assert out.target_sigma.shape == (len(out.target_nodes),)
     assert out.inlier_weights.shape == (len(out.keypoint_indices),)
-    mask = model.teacher_mask(inputs, pair.T_target_source)
+    mask = model.teacher_mask(inputs, pair.T_target_source, sigma_r=1.2, threshold=0.2)
     assert bool(mask.any())  # the pair overlaps: true node pairs exist for the losses
 
 
 def test_pose_hypotheses_choose_the_initial_pose_at_inference_only():
-    """0 keeps CAST's weighted SVD; >0 picks one of local_hypotheses' candidates, only in eval mode."""
+    """"svd" keeps CAST's weighted SVD; "hypotheses" picks one of local_hypotheses' candidates, in eval mode only."""
     from pcreg.models.mtpcr import _weighted_svd
     from pcreg.solvers import local_hypotheses
 
@@ -251,16 +258,17 @@ def test_pose_hypotheses_choose_the_initial_pose_at_inference_only():
     inputs = model.preprocess(src, tgt)
     with torch.no_grad():
         out = model(inputs)
-        model.config = model.config.replace(pose_hypotheses=0)
+        model.config = model.config.replace(inference__pose="svd")
         plain = model(inputs)
     cfg = model.config
     svd = _weighted_svd(plain.virtual_points, plain.anchor_points, plain.inlier_weights)
     assert torch.allclose(plain.initial_transform, svd)
     cands = local_hypotheses(out.virtual_points, out.anchor_points, out.inlier_weights,
-                             inlier_threshold=cfg.local_matching_radius, neighbors=cfg.hypothesis_neighbors,
+                             inlier_threshold=cfg.fine.local_matching_radius,
+                             neighbors=cfg.inference.hypothesis_neighbors,
                              num_hypotheses=24).transformations
     assert min(float((out.initial_transform.double() - c).abs().max()) for c in cands) < 1e-5
-    model.config = model.config.replace(pose_hypotheses=24)
+    model.config = model.config.replace(inference__pose="hypotheses")
     model.train()
     trained = model(inputs)  # training mode: always the differentiable weighted SVD
     assert torch.allclose(trained.initial_transform,
@@ -270,6 +278,6 @@ def test_pose_hypotheses_choose_the_initial_pose_at_inference_only():
 def test_training_fields_leave_out_inference_only_fields():
     cfg = MTPCRConfig.preset("cpu-small")
     fields = cfg.training_fields()
-    assert set(cfg.to_dict()) - set(fields) == set(MTPCRConfig.INFERENCE_FIELDS)
-    assert cfg.replace(pose_hypotheses=0).training_fields() == fields
-    assert cfg.replace(fine_k=4).training_fields() != fields
+    assert set(cfg.to_dict()) - set(fields) == set(MTPCRConfig.INFERENCE_SECTIONS)
+    assert cfg.replace(inference__pose="svd").training_fields() == fields
+    assert cfg.replace(fine__k=4).training_fields() != fields

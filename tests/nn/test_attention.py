@@ -399,3 +399,118 @@ def test_follows_dtype():
     assert layer(torch.randn(1, 3, 8, dtype=D64)).dtype == D64
     assert GeometricStructureEmbedding(8, 0.2, 15.0, 3).double()(torch.randn(1, 4, 3, dtype=D64)).dtype == D64
     assert math.isfinite(float(layer(torch.randn(1, 3, 8, dtype=D64)).detach().sum()))
+
+
+# ------------------------------------------------------------------------------- the authors' code (CAST / MT-PCR)
+# Plain references written from the semantics of CAST's layers; pcreg's options that reproduce them.
+
+
+def _ln(x, layer):
+    return F.layer_norm(x, x.shape[-1:], layer.weight, layer.bias, layer.eps)
+
+
+def _lin(x, layer):
+    return F.linear(x, layer.weight, layer.bias)
+
+
+def _ffn_ref(x, ffn):
+    """CAST's AttentionOutput: LN(x + squeeze(relu(expand(x))))."""
+    return _ln(x + _lin(F.relu(_lin(x, ffn.expand)), ffn.squeeze), ffn.norm)
+
+
+def _heads(x, h):
+    return x.view(*x.shape[:-1], h, x.shape[-1] // h)
+
+
+def test_linear_transformer_layer_matches_cast_linear_layer():
+    """CAST's LinearTransformerLayer: phi = elu + 1, phi(q) (phi(K)^T V) / (phi(q) . sum phi(k) + 1e-4), then
+    its Linear, LN(x + .), then the post-norm FFN."""
+    torch.manual_seed(0)
+    x, mem = _randn(1, 6, 8, dtype=D64), _randn(1, 9, 8, seed=1, dtype=D64)
+    for eps in (1e-4, 1e-6):
+        layer = LinearTransformerLayer(8, 2, eps=eps).double()
+        att = layer.attention
+        q, k, v = (_heads(_lin(t, p), 2) for t, p in ((x, att.proj_q), (mem, att.proj_k), (mem, att.proj_v)))
+        q, k = F.elu(q) + 1.0, F.elu(k) + 1.0  # (1, N, H, D)
+        num = torch.einsum("bnhd,bmhd,bmhe->bnhe", q, k, v)
+        den = torch.einsum("bnhd,bmhd->bnh", q, k)[..., None] + eps
+        h = _ln(_lin((num / den).flatten(2), att.proj_out) + x, layer.norm)
+        torch.testing.assert_close(layer(x, mem), _ffn_ref(h, layer.ffn), rtol=1e-12, atol=1e-12)
+    assert LinearTransformerLayer(8, 2).attention.eps == 1e-6  # pcreg's default is unchanged
+    # the eps matters for small features
+    tiny_x, tiny_m = 1e-3 * x, 1e-3 * mem
+    a, b = LinearAttention(8, 2, eps=1e-4).double(), LinearAttention(8, 2, eps=1e-6).double()
+    b.load_state_dict(a.state_dict())
+    assert not torch.allclose(a(tiny_x, tiny_m), b(tiny_x, tiny_m), rtol=0, atol=1e-14)
+    with pytest.raises(ValueError, match="eps must be a finite number >= 0"):
+        LinearTransformerLayer(8, 2, eps=-1.0)
+
+
+def _sparse_layer_ref(layer, x, mem, idx, mask):
+    """CAST's SparseTransformerLayer: per-query keys mem[idx], logits - 1e6 * (1 - mask), softmax, its Linear,
+    LN(x + .), post-norm FFN. ``mask`` is 1 for a used slot (None: all used)."""
+    att = layer.attention
+    h = att.num_heads
+    q = _heads(_lin(x, att.proj_q), h)  # (B, N, H, D)
+    k = _heads(gather_tokens(_lin(mem, att.proj_k), idx), h)  # (B, N, S, H, D)
+    v = _heads(gather_tokens(_lin(mem, att.proj_v), idx), h)
+    logits = torch.einsum("bnhd,bnshd->bhns", q, k) / math.sqrt(q.shape[-1])
+    if mask is not None:
+        logits = logits - 1e6 * (1.0 - mask[:, None])
+    w = torch.softmax(logits, dim=-1)
+    out = torch.einsum("bhns,bnshd->bnhd", w, v).flatten(2)
+    return _ffn_ref(_ln(_lin(out, att.proj_out) + x, layer.norm), layer.ffn)
+
+
+def test_spot_guided_attention_matches_cast_sparse_layer():
+    torch.manual_seed(0)
+    layer = SpotGuidedCrossAttention(8, 2).double()
+    x, mem = _randn(1, 7, 8, dtype=D64), _randn(1, 11, 8, seed=1, dtype=D64)
+    idx = torch.randint(0, 11, (1, 7, 5), generator=_gen(2))
+    pad = torch.rand(1, 7, 5, generator=_gen(3)) < 0.4
+    pad[..., 0] = False  # CAST's spots always hold the node's own match neighbourhood
+    torch.testing.assert_close(layer(x, mem, idx, pad), _sparse_layer_ref(layer, x, mem, idx, (~pad).double()),
+                               rtol=1e-12, atol=1e-12)
+
+
+def test_consistency_aware_attention_empty_seeds_option():
+    """CAST attends to the top-K seeds with K = the number of candidates, which can be 0: its message is then its
+    Linear of an empty sum, the bias (empty_seeds="bias"); pcreg's default gives a zero message."""
+    torch.manual_seed(0)
+    zero = ConsistencyAwareSelfAttention(8, 2).double()
+    bias = ConsistencyAwareSelfAttention(8, 2, empty_seeds="bias").double()
+    bias.load_state_dict(zero.state_dict())
+    assert zero.empty_seeds == "zero"
+    x = _randn(2, 6, 8, dtype=D64)
+    seeds = torch.tensor([[0, 3, 5], [1, 2, 0]])
+    pad = torch.tensor([[False, False, True], [True, True, True]])  # cloud 1: no seed
+    out_zero, out_bias = zero(x, seeds, pad), bias(x, seeds, pad)
+    torch.testing.assert_close(out_bias[0], out_zero[0], rtol=1e-12, atol=1e-12)  # with seeds: the same
+    # CAST, cloud 0: the two seeds; cloud 1: no key at all
+    ref0 = _sparse_layer_ref(zero, x[:1], x[:1], seeds[:1, None, :2].expand(1, 6, 2), None)
+    torch.testing.assert_close(out_bias[:1], ref0, rtol=1e-12, atol=1e-12)
+    ref1 = _ffn_ref(_ln(zero.attention.proj_out.bias + x[1], zero.norm), zero.ffn)
+    torch.testing.assert_close(out_bias[1], ref1, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(out_zero[1], _ffn_ref(_ln(x[1], zero.norm), zero.ffn), rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="empty_seeds must be one of 'zero', 'bias'"):
+        ConsistencyAwareSelfAttention(8, 2, empty_seeds="none")
+
+
+def _cast_seeding(compat, conf, num_seeds, threshold):
+    """CAST's seeding: candidates c < threshold * max(c); K = min(#candidates over the batch, num_seeds);
+    top-K of candidate * confidence."""
+    sel = compat < compat.max(-1, keepdim=True).values * threshold
+    k = int(min(int(sel.int().sum(-1).min()), num_seeds))
+    return (sel.float().to(conf.dtype) * conf).topk(k, dim=-1).indices
+
+
+@pytest.mark.parametrize("n, threshold", [(200, 0.3), (60, 0.3), (30, 0.5), (30, 1e-9)])
+def test_select_seeds_below_matches_cast_seeding(n, threshold):
+    g = _gen(n)
+    compat = (torch.rand(1, n, generator=g, dtype=D64) + 1.0 / n).clamp(max=1.0)  # >= 1/N, as CAST's
+    conf = torch.rand(1, n, generator=g, dtype=D64) * compat + 1e-9
+    ref = _cast_seeding(compat, conf, 48, threshold)
+    idx, pad = select_seeds(conf, compat, num_seeds=48, threshold=threshold, criterion="below")
+    assert idx.shape == (1, min(48, n))
+    assert idx[~pad].tolist() == ref[0].tolist()  # same seeds, same order (by decreasing confidence)
+    assert int((~pad).sum()) == ref.shape[1]  # fewer candidates: exactly those; none: no seed

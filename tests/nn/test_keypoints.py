@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from torch.autograd import gradcheck
@@ -142,3 +144,120 @@ def test_errors():
         det(nodes, points.long(), feats, idx)
     with pytest.raises(ValueError, match="group_norm"):
         KeypointDetector(4, embed_dim=10, group_norm=4)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# defaults frozen; CAST's code (the ``sigma_bias`` option)
+
+# Outputs of ``_det(c=3, embed_dim=4, descriptor_dim=4)`` on ``_cloud(nd=12, m=3, c=3, k=4)`` with slot (1, 3)
+# padded, computed by the module as it was before the CAST options were added (float64).
+_FROZEN_KEYS = [
+    "desc1.linear.weight", "desc1.norm.bias", "desc1.norm.weight", "desc2.linear.weight", "desc2.norm.bias",
+    "desc2.norm.weight", "embed1.linear.weight", "embed1.norm.bias", "embed1.norm.weight", "embed2.linear.weight",
+    "embed2.norm.bias", "embed2.norm.weight", "sigma_linear.bias", "sigma_linear.weight", "sigma_unary.linear.weight",
+    "sigma_unary.norm.bias", "sigma_unary.norm.weight",
+]
+_FROZEN_KP = [[0.7448988830480121, 0.7311343149890075, 0.2553482870781869],
+              [0.41154721717918175, 0.327358594011172, 0.38630685471046017],
+              [0.7417995273384854, 0.7341378625104121, 0.25712772360945124]]
+_FROZEN_SIGMA = [0.7381800802289572, 0.7265841267871982, 0.8244583208044722]
+_FROZEN_DESC = [[0.0013677417366396807, 2.263864298782638, 1.981677221119527, 0.4678765459541358],
+                [0.8533983841658019, 1.1877806066082521, 1.4923272024051675, 0.5618963444321557],
+                [0.0, 2.238055247240486, 1.963167111097008, 0.4150969489998321]]
+
+
+def _frozen_case(**kw):
+    det = _det(c=3, embed_dim=4, descriptor_dim=4, **kw)
+    nodes, points, feats, idx = _cloud(nd=12, m=3, c=3, k=4)
+    idx[1, 3] = 12
+    return det, (nodes, points, feats, idx)
+
+
+@pytest.mark.parametrize("explicit", [False, True])
+def test_default_matches_the_frozen_reference(explicit):
+    det, args = _frozen_case(**({"sigma_bias": False} if explicit else {}))
+    assert sorted(det.state_dict()) == _FROZEN_KEYS
+    kp, sigma, desc = det(*args)
+    # float64 values printed with 17 digits; the tolerance only absorbs summation-order differences of BLAS builds
+    torch.testing.assert_close(kp, torch.tensor(_FROZEN_KP, dtype=D64), rtol=0, atol=1e-12)
+    torch.testing.assert_close(sigma, torch.tensor(_FROZEN_SIGMA, dtype=D64), rtol=0, atol=1e-12)
+    torch.testing.assert_close(desc, torch.tensor(_FROZEN_DESC, dtype=D64), rtol=0, atol=1e-12)
+
+
+def _cast_unary(block, x, bias):
+    """CAST's UnaryBlock: Linear (with or without bias), GroupNorm on the channels-first view, LeakyReLU(0.1).
+
+    (N, C) inputs are normalised over all rows (a (1, C, N) view); (M, k, C) inputs per row m (an (M, C, k) view).
+    """
+    y = torch.nn.functional.linear(x, block.linear.weight, block.linear.bias if bias else None)
+    flat = y.ndim == 2
+    y = (y[None] if flat else y).transpose(1, 2)
+    y = torch.nn.functional.group_norm(y, block.norm.num_groups, block.norm.weight, block.norm.bias, eps=1e-5)
+    y = y.transpose(1, 2)
+    return torch.nn.functional.leaky_relu(y[0] if flat else y, 0.1)
+
+
+def _cast_detector(det, nodes, points, feats, k):
+    """CAST's ``KeypointDetector`` + ``DescExtractor`` written from its semantics, with ``det``'s weights."""
+    knn_idx = torch.cdist(nodes, points).topk(k, dim=1, largest=False).indices
+    knn_xyz = points[knn_idx]  # (M, k, 3)
+    rel = knn_xyz - nodes[:, None]
+    x1 = feats[knn_idx]
+    grouped = torch.cat([rel, rel.norm(dim=-1, keepdim=True), x1], dim=-1)
+    emb = _cast_unary(det.embed2, _cast_unary(det.embed1, grouped, False), False)
+    w = torch.softmax(emb.max(dim=-1).values, dim=-1)[..., None]
+    keypoints = (w * knn_xyz).sum(dim=-2)
+    att_map = emb * w
+    hidden = _cast_unary(det.sigma_unary, att_map.sum(dim=-2), True)
+    sigma = torch.nn.functional.softplus(det.sigma_linear(hidden)).squeeze(-1) + 0.001
+    x2 = x1.max(dim=1, keepdim=True).values.expand(-1, k, -1)
+    d = _cast_unary(det.desc2, _cast_unary(det.desc1, torch.cat([x2, x1, att_map], dim=-1), False), False)
+    return keypoints, sigma, torch.relu(d.max(dim=1).values)
+
+
+def test_sigma_bias_adds_one_parameter_and_matches_cast():
+    det = _det(sigma_bias=True)
+    assert sorted(det.state_dict()) == sorted([*_FROZEN_KEYS, "sigma_unary.linear.bias"])
+    bias = det.sigma_unary.linear.bias
+    assert bias.shape == (8,) and bias.requires_grad and bool((bias.abs() <= 1 / math.sqrt(8)).all())
+    assert "sigma_bias=True" in repr(det)
+    nodes, points, feats, idx = _cloud(k=6)
+    ours = det(nodes, points, feats, idx)
+    ref = _cast_detector(det, nodes, points, feats, 6)
+    for a, b in zip(ours, ref):
+        torch.testing.assert_close(a, b)
+    # the bias matters: GroupNorm removes a bias only up to its per-group mean (here 4 channels per group)
+    with torch.no_grad():
+        bias.copy_(torch.linspace(-1.0, 1.0, 8, dtype=D64))
+    sigma_biased = det(nodes, points, feats, idx)[1]
+    plain = _det()
+    plain.load_state_dict({k: v for k, v in det.state_dict().items() if k != "sigma_unary.linear.bias"})
+    with torch.no_grad():
+        bias.zero_()
+    torch.testing.assert_close(det(nodes, points, feats, idx)[1], plain(nodes, points, feats, idx)[1])
+    assert not torch.allclose(sigma_biased, plain(nodes, points, feats, idx)[1])
+
+
+def test_default_matches_cast_without_the_sigma_bias():
+    det = _det()
+    nodes, points, feats, idx = _cloud(k=6)
+    for a, b in zip(det(nodes, points, feats, idx), _cast_detector(det, nodes, points, feats, 6)):
+        torch.testing.assert_close(a, b)
+
+
+def test_sigma_bias_gradcheck():
+    det = _det(c=2, embed_dim=4, descriptor_dim=4, sigma_bias=True)
+    nodes, points, feats, idx = _cloud(nd=10, m=3, c=2, k=4)
+    params = dict(det.named_parameters())
+
+    def f(bias, nodes, feats):
+        out = torch.func.functional_call(det, {**params, "sigma_unary.linear.bias": bias}, (nodes, points, feats, idx))
+        return out[1]
+
+    args = [t.detach().clone().requires_grad_(True) for t in (params["sigma_unary.linear.bias"], nodes, feats)]
+    assert gradcheck(f, args, fast_mode=True)
+
+
+def test_sigma_bias_must_be_a_bool():
+    with pytest.raises(TypeError, match="sigma_bias"):
+        KeypointDetector(4, embed_dim=8, descriptor_dim=8, group_norm=2, sigma_bias=1)

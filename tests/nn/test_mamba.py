@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
-from pcreg.nn.mamba import MambaBlock, MambaEncoder, MambaMixer, init_mamba_weights
+from pcreg.nn.mamba import MAMBA_INITS, MAMBA_LAYERS, MambaBlock, MambaEncoder, MambaMixer, init_mamba_weights
 
 
 def test_mixer_and_block_shapes():
@@ -133,6 +135,7 @@ def _cloud(n, seed):
 
 def _encoder(**kw):
     torch.manual_seed(0)
+    kw.setdefault("grid_size", None)
     kw.setdefault("num_layers", 3)
     kw.setdefault("orders", ["z", "hilbert-trans", "z-trans"])
     return MambaEncoder(8, d_state=2, **kw).double().eval()
@@ -258,3 +261,246 @@ def test_encoder_options_final_norm_rmsnorm_dropout():
     assert not torch.equal(enc(f, pts), y)  # train: dropout / drop path active
     with pytest.raises(ValueError, match="dropout"):
         MambaEncoder(8, dropout=1.5)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# defaults frozen before the upstream options were added; the upstream options against plain references
+
+
+def key_hash(module):
+    """(number of state-dict entries, short hash of their names and shapes, in order)."""
+    text = "\n".join(f"{k}:{tuple(v.shape)}" for k, v in module.state_dict().items())
+    return len(module.state_dict()), hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def checksum(t):
+    """Two numbers that move with any entry of ``t``: a ramp-weighted sum and the L1 norm."""
+    w = torch.linspace(-1, 1, t.numel(), dtype=torch.float64).view_as(t)
+    return float((t.double() * w).sum()), float(t.double().abs().sum())
+
+
+def param_sum(module):
+    return float(sum(p.detach().double().sum() for p in module.parameters()))
+
+
+# computed with the code as it was before mamba_layer / mamba_init / cell_alignment existed
+FROZEN_ENCODERS = {
+    "grid-none": ((34, "c7de07ac76230424"), 45.6025575944077, (-8.422997706232428, 384.58501229962144)),
+    "grid-0.02": ((17, "052408c593c97989"), 12.35275278770132, (-8.29021460074807, 387.44180383846935)),
+}
+
+
+@pytest.mark.parametrize("case", sorted(FROZEN_ENCODERS))
+def test_encoder_defaults_unchanged(case):
+    torch.manual_seed(0)
+    if case == "grid-none":
+        enc = MambaEncoder(16, num_layers=2, orders=["z", "hilbert"], d_state=4, grid_size=None)
+    else:
+        enc = MambaEncoder(16, num_layers=1, d_state=4)  # the default grid is 0.02 (MT-PCR's)
+    enc = enc.double().eval()
+    g = torch.Generator().manual_seed(2)
+    pts, f = torch.rand(30, 3, generator=g, dtype=torch.float64), torch.randn(30, 16, generator=g, dtype=torch.float64)
+    keys, psum, out = FROZEN_ENCODERS[case]
+    assert key_hash(enc) == keys
+    assert param_sum(enc) == pytest.approx(psum, rel=1e-12)
+    with torch.no_grad():
+        got = checksum(enc(f, pts))
+    # rtol, not equality: numba's fast-math scan may round differently with the memory layout
+    assert got == pytest.approx(out, rel=1e-10, abs=1e-10)
+    assert (enc.mamba_layer, enc.mamba_init, enc.cell_alignment) == ("pre-norm", "rescaled", "cloud")
+
+
+def test_encoder_defaults_shared_with_the_coarse_chain():
+    import inspect
+
+    sig = inspect.signature(MambaEncoder)
+    expect = dict(d_model=128, orders=("z", "z", "z"), grid_size=0.02, depth=16, order_indicator=False, dropout=0.0,
+                  backend="auto", mamba_layer="pre-norm", mamba_init="rescaled", cell_alignment="cloud")
+    assert {k: sig.parameters[k].default for k in expect} == expect
+
+
+def morton_ref(cell):
+    code = 0
+    for level in range(20, -1, -1):
+        for c in cell:
+            code = (code << 1) | ((int(c) >> level) & 1)
+    return code
+
+
+def world_zorder_ref(points, grid_size):
+    """MT-PCR's serialization: cells floor(p / g) - min, Z-order codes, sorted (ties kept in input order)."""
+    cells = torch.floor(points / grid_size).long()
+    cells = cells - cells.min(0).values
+    codes = [morton_ref(c.tolist()) for c in cells]
+    return torch.tensor(sorted(range(len(codes)), key=lambda i: codes[i]))
+
+
+def mamba_ref(x, P, prefix):
+    """mamba-ssm's Mamba forward on one sequence (L, C), written out: causal depthwise conv, SiLU, Δ, B, C
+    from x_proj, softplus(Δ + bias), the selective recurrence, D skip, SiLU(z) gate, out_proj."""
+    w_in = P[prefix + "in_proj.weight"]
+    d_inner = w_in.shape[0] // 2
+    xz = x @ w_in.T
+    u, z = xz[:, :d_inner], xz[:, d_inner:]
+    w = P[prefix + "conv1d.weight"][:, 0, :]  # (D, K)
+    k = w.shape[1]
+    padded = torch.cat([u.new_zeros(k - 1, d_inner), u])
+    u = F.silu(torch.stack([(padded[t : t + k] * w.T).sum(0) for t in range(x.shape[0])]) + P[prefix + "conv1d.bias"])
+    dt_w = P[prefix + "dt_proj.weight"]
+    r, n = dt_w.shape[1], P[prefix + "A_log"].shape[1]
+    dbl = u @ P[prefix + "x_proj.weight"].T
+    dt, bm, cm = dbl[:, :r], dbl[:, r : r + n], dbl[:, r + n :]
+    delta = F.softplus(dt @ dt_w.T + P[prefix + "dt_proj.bias"])
+    a = -torch.exp(P[prefix + "A_log"].to(x.dtype))
+    h = x.new_zeros(d_inner, n)
+    ys = []
+    for t in range(x.shape[0]):
+        h = torch.exp(delta[t, :, None] * a) * h + delta[t, :, None] * bm[t][None, :] * u[t, :, None]
+        ys.append(h @ cm[t] + P[prefix + "D"].to(x.dtype) * u[t])
+    y = torch.stack(ys) * F.silu(z)
+    return y @ P[prefix + "out_proj.weight"].T
+
+
+def lin_ref(x, P, name):
+    out = x @ P[name + ".weight"].T
+    return out + P[name + ".bias"] if name + ".bias" in P else out
+
+
+def ln_ref(x, P, name):
+    return F.layer_norm(x, x.shape[-1:], P[name + ".weight"], P[name + ".bias"], 1e-5)
+
+
+def ffn_post_ref(x, P, expand, squeeze, norm):
+    """MT-PCR's AttentionOutput: LN(x + squeeze(relu(expand(x))))."""
+    return ln_ref(x + lin_ref(F.relu(lin_ref(x, P, expand)), P, squeeze), P, norm)
+
+
+def mtpcr_mamba_layer_ref(x, P, prefix=""):
+    """The first half of MT-PCR's RPEMambaLayer on one sequence: LN(x + Linear(Mamba(x))) (then comes the
+    feed-forward, :func:`ffn_post_ref`)."""
+    return ln_ref(x + lin_ref(mamba_ref(x, P, prefix + "mixer."), P, prefix + "proj"), P, prefix + "norm")
+
+
+def test_post_norm_layer_matches_mtpcr_reference():
+    torch.manual_seed(0)
+    enc = MambaEncoder(16, num_layers=1, d_state=4, mamba_layer="post-norm", cell_alignment="world",
+                       backend="reference").double().eval()
+    P = enc.state_dict()
+    assert {k for k in P if not k.startswith("blocks.0.mixer.")} == {
+        "blocks.0.proj.weight", "blocks.0.proj.bias", "blocks.0.norm.weight", "blocks.0.norm.bias",
+        "ffns.0.norm.weight", "ffns.0.norm.bias", "ffns.0.fc1.weight", "ffns.0.fc1.bias", "ffns.0.fc2.weight",
+        "ffns.0.fc2.bias"}
+    assert P["ffns.0.fc1.weight"].shape == (32, 16)  # hidden 2C, as AttentionOutput
+    with torch.no_grad():  # make the biases and norms matter
+        for k, v in enc.named_parameters():
+            if k.endswith("bias") or "norm" in k:
+                v.add_(0.1 * torch.randn_like(v))
+    P = enc.state_dict()
+    g = torch.Generator().manual_seed(4)
+    pts = torch.rand(23, 3, generator=g, dtype=torch.float64) * 2 - 0.5
+    f = torch.randn(23, 16, generator=g, dtype=torch.float64)
+    order = world_zorder_ref(pts, 0.02)
+    h = mtpcr_mamba_layer_ref(f[order], P, "blocks.0.")
+    h = ffn_post_ref(h, P, "ffns.0.fc1", "ffns.0.fc2", "ffns.0.norm")
+    expect = torch.empty_like(h)
+    expect[order] = h
+    with torch.no_grad():
+        torch.testing.assert_close(enc(f, pts), expect, rtol=1e-10, atol=1e-10)
+        for backend in ("numba", "auto"):
+            enc.blocks[0].mixer.backend = backend
+            torch.testing.assert_close(enc(f, pts), expect, rtol=1e-10, atol=1e-10)
+    # the block alone is LN(x + proj(mixer(x)))
+    blk = enc.blocks[0]
+    x = f[None, :7]
+    torch.testing.assert_close(blk(x)[0], mtpcr_mamba_layer_ref(f[:7], P, "blocks.0."), rtol=1e-10, atol=1e-10)
+
+
+def test_post_norm_packed_batch_and_dropout():
+    torch.manual_seed(0)
+    enc = MambaEncoder(8, num_layers=2, d_state=2, mamba_layer="post-norm", grid_size=None).double().eval()
+    a, b = _cloud(11, 4), _cloud(6, 5) * 3 + 10
+    fa, fb = torch.randn(11, 8, dtype=torch.float64), torch.randn(6, 8, dtype=torch.float64)
+    packed = enc(torch.cat([fa, fb]), torch.cat([a, b]), lengths=[11, 6])
+    torch.testing.assert_close(packed, torch.cat([enc(fa, a), enc(fb, b)]), rtol=0, atol=1e-12)
+    drop = MambaEncoder(8, num_layers=1, d_state=2, mamba_layer="post-norm", dropout=0.5, grid_size=None).double()
+    drop.train()
+    assert not torch.equal(drop(fa, a), drop(fa, a))
+
+
+def test_default_init_draws_like_mamba_ssm():
+    """mamba_init='default': the parameters of MT-PCR's layer built from the same random state, and the same
+    number of draws (the generator ends in the same state)."""
+    torch.manual_seed(5)
+    enc = MambaEncoder(16, num_layers=1, d_state=4, mamba_layer="post-norm", mamba_init="default")
+    after = torch.rand(3)
+    torch.manual_seed(5)
+    d_inner, rank = 32, 1
+    in_proj = torch.nn.Linear(16, 2 * d_inner, bias=False)
+    conv = torch.nn.Conv1d(d_inner, d_inner, 4, groups=d_inner, padding=3)
+    x_proj = torch.nn.Linear(d_inner, rank + 8, bias=False)
+    dt_proj = torch.nn.Linear(rank, d_inner)
+    torch.nn.init.uniform_(dt_proj.weight, -(rank**-0.5), rank**-0.5)
+    dt = torch.exp(torch.rand(d_inner) * (math.log(0.1) - math.log(1e-3)) + math.log(1e-3)).clamp(min=1e-4)
+    dt_bias = dt + torch.log(-torch.expm1(-dt))
+    out_proj = torch.nn.Linear(d_inner, 16, bias=False)
+    linear = torch.nn.Linear(16, 16)
+    expand, squeeze = torch.nn.Linear(16, 32), torch.nn.Linear(32, 16)
+    assert torch.equal(torch.rand(3), after)
+    m, blk, ffn = enc.blocks[0].mixer, enc.blocks[0], enc.ffns[0]
+    pairs = [(m.in_proj.weight, in_proj.weight), (m.conv1d.weight, conv.weight), (m.conv1d.bias, conv.bias),
+             (m.x_proj.weight, x_proj.weight), (m.dt_proj.weight, dt_proj.weight), (m.dt_proj.bias, dt_bias),
+             (m.out_proj.weight, out_proj.weight), (blk.proj.weight, linear.weight), (blk.proj.bias, linear.bias),
+             (ffn.fc1.weight, expand.weight), (ffn.fc1.bias, expand.bias), (ffn.fc2.weight, squeeze.weight),
+             (ffn.fc2.bias, squeeze.bias)]
+    for got, want in pairs:
+        assert torch.equal(got, want)
+    assert torch.equal(m.A_log, torch.log(torch.arange(1.0, 5.0)).repeat(d_inner, 1)) and bool((m.D == 1).all())
+    assert bool((blk.norm.weight == 1).all()) and bool((ffn.norm.bias == 0).all())
+    # the rescaled default zeroes the Linear biases, "default" keeps torch's
+    torch.manual_seed(5)
+    resc = MambaEncoder(16, num_layers=1, d_state=4, mamba_layer="post-norm")
+    assert bool((resc.ffns[0].fc1.bias == 0).all()) and not bool((ffn.fc1.bias == 0).all())
+
+
+def test_default_init_pre_norm_and_order_indicator():
+    torch.manual_seed(1)
+    enc = MambaEncoder(8, num_layers=2, d_state=2, mamba_init="default", order_indicator=True)
+    assert enc.order_scale.shape == (1, 8)
+    assert not bool((enc.ffns[1].fc1.bias == 0).all())
+    mixer = MambaMixer(8, d_state=2)
+    before = mixer.dt_proj.bias.detach().clone()
+    mixer.reset_parameters()
+    dt = F.softplus(mixer.dt_proj.bias.detach().double())
+    assert not torch.equal(before, mixer.dt_proj.bias) and float(dt.min()) >= 1e-4 * (1 - 1e-6)
+    assert mixer.dt_proj.bias._no_reinit
+
+
+def test_world_cell_alignment_in_the_encoder():
+    torch.manual_seed(0)
+    enc = MambaEncoder(8, num_layers=1, d_state=2, ffn_ratio=0, cell_alignment="world").double().eval()
+    g = torch.Generator().manual_seed(9)
+    pts = torch.rand(40, 3, generator=g, dtype=torch.float64) * 0.3 + 0.011  # offset: the grids differ
+    f = torch.randn(40, 8, generator=g, dtype=torch.float64)
+    order = world_zorder_ref(pts, 0.02)
+    perm, inv = enc._permutations(pts, [40])
+    assert torch.equal(perm[0], order)
+    cloud = MambaEncoder(8, num_layers=1, d_state=2, ffn_ratio=0).double().eval()
+    assert not torch.equal(cloud._permutations(pts, [40])[0][0], order)
+    blk = enc.blocks[0]
+    expect = torch.empty_like(f)
+    expect[order] = blk(f[order][None])[0]
+    torch.testing.assert_close(enc(f, pts), expect, rtol=0, atol=1e-12)
+
+
+def test_upstream_option_errors():
+    with pytest.raises(ValueError, match="mamba_layer must be one of 'pre-norm', 'post-norm'"):
+        MambaEncoder(8, mamba_layer="postnorm")
+    with pytest.raises(ValueError, match="mamba_init must be one of 'rescaled', 'default'"):
+        MambaEncoder(8, mamba_init="xavier")
+    with pytest.raises(ValueError, match="cell_alignment must be one of 'cloud', 'world'"):
+        MambaEncoder(8, cell_alignment="origin")
+    with pytest.raises(ValueError, match="cell_alignment='world' needs a grid_size"):
+        MambaEncoder(8, cell_alignment="world", grid_size=None)
+    with pytest.raises(ValueError, match="layout must be one of"):
+        MambaBlock(8, layout="sandwich")
+    assert MAMBA_LAYERS == ("pre-norm", "post-norm") and MAMBA_INITS == ("rescaled", "default")

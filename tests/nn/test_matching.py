@@ -405,3 +405,246 @@ def test_fine_matching_errors():
         FineMatching(4, radius=0.0)
     with pytest.raises(TypeError, match="radius"):
         FineMatching(4)  # radius is required
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# defaults frozen; CAST's code (the options top_k_scope, learnable, feature_bias, prior_radius_sq)
+
+# Outputs of the modules as they were before the CAST options were added (float64, 17 digits): a seeded
+# KeypointMatching(4, top_k=None / 2, feature_dim=4, group_norm=2) on _km_inputs(k=3, p=4, d=4), and a seeded
+# FineMatching(3, 2, k=3, radius=0.15) on _fine_case().
+_FROZEN_KM_KEYS = ["W", "feature.linear.weight", "feature.norm.bias", "feature.norm.weight", "proj_k.weight",
+                   "proj_q.weight"]
+_FROZEN_KM = {
+    None: {
+        "vp": [[-0.1448529313792729, -0.4890748106746249, -0.3898643183686951],
+               [-0.587222598359879, 2.832104167511146, 0.9039973689601122],
+               [0.2510972508799335, 0.14046652225780049, 0.1992495484539515]],
+        "vs": [0.6540943265958774, 0.06929433371211201, 0.5131305724154159],
+        "feat": [[-0.12818638753698894, -0.10362457822079792, -0.030142347020249795, 0.9702415430061611],
+                 [1.6672419687237332, 0.3860282639975839, 1.4631021971403728, -0.1511057790853554],
+                 [0.5317456575686068, -0.026690623271205506, 0.10848515258099847, -0.07293476316714802]],
+    },
+    2: {
+        "vp": [[-0.1448529313792729, -0.4890748106746249, -0.3898643183686951],
+               [-0.587222598359879, 2.832104167511146, 0.9039973689601122],
+               [0.4072716909416973, -0.6948266291923118, 0.3133330234197369]],
+        "vs": [0.6540943265958774, 0.06929433371211201, 0.4594302340657169],
+        "feat": [[-0.12494578087095704, -0.09984402670338657, -0.0306544038475558, 0.9845301853136662],
+                 [1.7644785409951187, 0.4550997799216101, 1.4849132892468457, -0.15346408056130167],
+                 [0.25986624533104186, -0.023154649050433483, -0.0014805686937908351, -0.061345294353402836]],
+    },
+}
+_FROZEN_KM_LOGITS = [[0.0, -0.11329795461671904, 0.0, -0.2077225187483229],
+                     [0.0, 0.0, 0.0, 0.4394132525766028],
+                     [0.1965130784975055, 0.030079093099805297, 0.2525915722427237, 0.25472894684205516]]
+_FROZEN_FM_CORR = [[0.1828699421479349, 0.1940962130256404, 0.22612123785976243],
+                   [0.10583412063704291, 0.21046115097974258, 0.24605579375660866],
+                   [0.1054635916788487, 0.21047391990527356, 0.24617351205253657]]
+_FROZEN_FM_W = [0.4640650064832331, 0.40903722256761343, 0.0]
+
+
+def _close(a, b):  # float64 values printed with 17 digits; the tolerance absorbs BLAS summation orders only
+    torch.testing.assert_close(a, torch.as_tensor(b, dtype=D64), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("top_k", [None, 2])
+@pytest.mark.parametrize("explicit", [False, True])
+def test_keypoint_matching_default_matches_the_frozen_reference(top_k, explicit):
+    kw = {"top_k_scope": "row", "learnable": True, "feature_bias": False} if explicit else {}
+    torch.manual_seed(0)
+    km = KeypointMatching(4, top_k=top_k, feature_dim=4, group_norm=2, **kw).double()
+    assert sorted(km.state_dict()) == _FROZEN_KM_KEYS
+    out = km(*_km_inputs(k=3, p=4, d=4))
+    _close(out.virtual_points, _FROZEN_KM[top_k]["vp"])
+    _close(out.virtual_sigma, _FROZEN_KM[top_k]["vs"])
+    _close(out.matching_logits, _FROZEN_KM_LOGITS)
+    _close(out.features, _FROZEN_KM[top_k]["feat"])
+
+
+def _cast_unary(block, x, bias):
+    """CAST's UnaryBlock on (N, C): Linear (bias or not), GroupNorm over all rows ((1, C, N) view), LeakyReLU."""
+    y = torch.nn.functional.linear(x, block.linear.weight, block.linear.bias if bias else None)
+    y = torch.nn.functional.group_norm(y.T[None], block.norm.num_groups, block.norm.weight, block.norm.bias,
+                                       eps=1e-5)[0].T
+    return torch.nn.functional.leaky_relu(y, 0.1)
+
+
+def _cast_keypoint_matching(km, feat, knn_xyz, knn_feat, weights, knn_weights, num_neighbors, bias):
+    """CAST's KeypointMatching (no mask, as its model calls it) then corres_embedding, from their semantics."""
+    q = km.proj_q(feat)[:, None, :]  # (N, 1, C)
+    k = km.proj_k(knn_feat).transpose(1, 2)  # (N, C, K)
+    scores = (q @ k)[:, 0, :]
+    if 0 < num_neighbors < k.shape[-1]:
+        neighbor_mask = torch.full_like(scores, -math.inf)
+        neighbor_mask[:, torch.topk(scores, k=num_neighbors, dim=-1)[1]] = 0.0  # CAST's indexing: a union
+        scores = scores + neighbor_mask
+    a = torch.softmax(scores, dim=-1)
+    xyz = (a[..., None] * knn_xyz).sum(1)
+    corres_feat = (a[..., None] * knn_feat).sum(1)
+    w_sym = torch.triu(km.W) + torch.triu(km.W).T
+    match_logits = torch.einsum("nc,cd,nkd->nk", feat, w_sym, knn_feat)
+    logit = torch.einsum("nc,cd,nd->n", feat, w_sym, corres_feat)[:, None]
+    corres_weight = (a * knn_weights).sum(-1, keepdim=True)
+    attentive = torch.cat([feat, corres_feat, weights[:, None], corres_weight, logit], dim=-1)
+    return xyz, corres_weight[:, 0], match_logits, _cast_unary(km.feature, attentive, bias)
+
+
+def _cast_km(d=4, **kw):
+    torch.manual_seed(0)
+    kw = {"top_k": 2, "top_k_scope": "union", "feature_bias": True, **kw}
+    return KeypointMatching(d, feature_dim=4, group_norm=2, **kw).double()
+
+
+def test_keypoint_matching_union_top_k_is_casts():
+    d, sa, pts, desc, sig, _ = _km_inputs(k=2, p=6, d=4, seed=3)
+    mask = torch.ones(2, 6, dtype=torch.bool)
+    km = _cast_km()
+    assert sorted(km.state_dict()) == sorted([*_FROZEN_KM_KEYS, "feature.linear.bias"])
+    assert "top_k_scope='union'" in repr(km) and "feature_bias=True" in repr(km)
+    # the case is one where the union is not every column and the rows' own top-2 sets differ
+    top = torch.einsum("kd,kpd->kp", km.proj_q(d), km.proj_k(desc)).topk(2, dim=1).indices
+    assert len(set(top.flatten().tolist())) in (3, 4) and set(top[0].tolist()) != set(top[1].tolist())
+    out = km(d, sa, pts, desc, sig, mask)
+    ref = _cast_keypoint_matching(km, d, pts, desc, sa, sig, 2, True)
+    for a, b in zip(out, ref):
+        torch.testing.assert_close(a, b)
+    # "row" keeps each row's own two: a different function here
+    row = KeypointMatching(4, top_k=2, feature_dim=4, group_norm=2, feature_bias=True).double()
+    row.load_state_dict(km.state_dict())
+    assert not torch.allclose(row(d, sa, pts, desc, sig, mask).virtual_points, out.virtual_points)
+
+
+def test_keypoint_matching_union_covering_every_column_equals_none():
+    d, sa, pts, desc, sig, _ = _km_inputs(k=40, p=5, d=4, seed=4)
+    mask = torch.ones(40, 5, dtype=torch.bool)
+    km = _cast_km(top_k=4)
+    every = KeypointMatching(4, feature_dim=4, group_norm=2, feature_bias=True).double()
+    every.load_state_dict(km.state_dict())
+    top = torch.einsum("kd,kpd->kp", km.proj_q(d), km.proj_k(desc)).topk(4, dim=1).indices
+    assert len(set(top.flatten().tolist())) == 5
+    for a, b, c in zip(km(d, sa, pts, desc, sig, mask), every(d, sa, pts, desc, sig, mask),
+                       _cast_keypoint_matching(km, d, pts, desc, sa, sig, 4, True)):
+        torch.testing.assert_close(a, b)
+        torch.testing.assert_close(a, c)
+
+
+def test_keypoint_matching_union_respects_the_candidate_mask():
+    d, sa, pts, desc, sig, mask = _km_inputs(k=5, p=6, d=4, seed=5)
+    mask[:, 0] = True
+    out = _cast_km(top_k=2)(d, sa, pts, desc, sig, mask)
+    pts2 = pts.clone()
+    pts2[~mask] = 1e3  # invalid candidates never contribute, whatever the union
+    out2 = _cast_km(top_k=2)(d, sa, pts2, desc, sig, mask)
+    torch.testing.assert_close(out.virtual_points, out2.virtual_points)
+    assert bool((out.virtual_points.abs() < 1e2).all())
+
+
+def test_keypoint_matching_not_learnable_is_casts():
+    km = _cast_km(top_k=None, learnable=False, feature_bias=False)
+    assert sorted(km.state_dict()) == ["W", "feature.linear.weight", "feature.norm.bias", "feature.norm.weight"]
+    assert not km.W.requires_grad and torch.equal(km.W, 0.5 * torch.eye(4, dtype=D64))
+    assert isinstance(km.proj_q, torch.nn.Identity) and "learnable=False" in repr(km)
+    d, sa, pts, desc, sig, _ = _km_inputs(k=4, p=5, d=4, seed=6)
+    mask = torch.ones(4, 5, dtype=torch.bool)
+    out = km(d, sa, pts, desc, sig, mask)
+    for a, b in zip(out, _cast_keypoint_matching(km, d, pts, desc, sa, sig, 0, False)):
+        torch.testing.assert_close(a, b)
+    # W_sym = I: the matching logits are plain dot products; the attention too
+    torch.testing.assert_close(out.matching_logits, torch.einsum("kd,kpd->kp", d, desc))
+
+
+def test_keypoint_matching_cast_options_gradcheck():
+    km = _cast_km(top_k=2)
+    d, sa, pts, desc, sig, _ = _km_inputs(k=3, p=4, d=4, seed=7)
+    mask = torch.ones(3, 4, dtype=torch.bool)
+    params = dict(km.named_parameters())
+
+    def f(bias, *a):
+        out = torch.func.functional_call(km, {**params, "feature.linear.bias": bias}, (*a, mask))
+        return out.virtual_points, out.virtual_sigma, out.matching_logits, out.features
+
+    args = [t.detach().clone().requires_grad_(True) for t in (params["feature.linear.bias"], d, sa, pts, desc, sig)]
+    assert gradcheck(f, args, fast_mode=True)
+
+
+def test_keypoint_matching_option_errors():
+    with pytest.raises(ValueError, match="top_k_scope"):
+        KeypointMatching(8, top_k=2, top_k_scope="all", feature_dim=8, group_norm=2)
+    with pytest.raises(TypeError, match="learnable"):
+        KeypointMatching(8, feature_dim=8, group_norm=2, learnable=1)
+    with pytest.raises(TypeError, match="feature_bias"):
+        KeypointMatching(8, feature_dim=8, group_norm=2, feature_bias="yes")
+
+
+def _fine_case():
+    g = _gen(6)
+    target = torch.rand(6, 3, generator=g, dtype=D64) * 0.3
+    source = target[:3] + 0.05 * torch.randn(3, 3, generator=g, dtype=D64)
+    fs, ft = torch.randn(3, 3, generator=g, dtype=D64), torch.randn(6, 3, generator=g, dtype=D64)
+    return source, fs, target, ft, knn(source, target, 3).indices
+
+
+@pytest.mark.parametrize("explicit", [False, True])
+def test_fine_matching_default_matches_the_frozen_reference(explicit):
+    torch.manual_seed(0)
+    kw = {"prior_radius": math.sqrt(0.15)} if explicit else {}
+    fm = FineMatching(3, 2, k=3, radius=0.15, **kw).double()
+    assert sorted(fm.state_dict()) == ["W", "proj.bias", "proj.weight"]
+    corr, w = fm(*_fine_case())
+    _close(corr, _FROZEN_FM_CORR)
+    _close(w, _FROZEN_FM_W)
+
+
+def _cast_fine(W, radius, k, ref_points, src_points, ref_desc, src_desc):
+    """CAST's FineMatching (k > 1) from its semantics: squared-distance knn and prior, descriptors given."""
+    sq = ((src_points[:, None, :] - ref_points[None, :, :]) ** 2).sum(-1)
+    dist, idx = sq.topk(k, dim=1, largest=False)
+    weight = torch.relu(1.0 - dist / radius)
+    w_sym = torch.triu(W) + torch.triu(W).T
+    scores = torch.einsum("nc,cd,nkd->nk", src_desc, w_sym, ref_desc[idx])
+    a = torch.softmax(scores * weight, dim=-1)
+    corres = torch.einsum("nk,nkc->nc", a, ref_points[idx])
+    return corres, torch.relu(1.0 - torch.linalg.vector_norm(src_points - corres, dim=-1) / radius)
+
+
+def test_fine_matching_prior_radius_sq_is_casts_and_the_descriptor_linear_is_proj():
+    torch.manual_seed(0)
+    fm = FineMatching(5, 4, k=4, radius=0.15, prior_radius_sq=0.15).double()
+    assert fm.prior_radius_sq == 0.15 and fm.prior_radius == pytest.approx(math.sqrt(0.15))
+    assert sorted(fm.state_dict()) == ["W", "proj.bias", "proj.weight"]
+    default = FineMatching(5, 4, k=4, radius=0.15).double()
+    assert default.prior_radius_sq == math.sqrt(0.15) ** 2 != 0.15  # one float64 rounding apart
+    # CAST applies its ``descriptor`` Linear at model level: the same Linear as ``proj``
+    descriptor = torch.nn.Linear(5, 4).double()
+    fm.proj.load_state_dict(descriptor.state_dict())
+    default.load_state_dict(fm.state_dict())
+    g = _gen(8)
+    target = torch.rand(30, 3, generator=g, dtype=D64) * 0.5
+    source = target[:12] + 0.04 * torch.randn(12, 3, generator=g, dtype=D64)
+    fs, ft = torch.randn(12, 5, generator=g, dtype=D64), torch.randn(30, 5, generator=g, dtype=D64)
+    idx = knn(source, target, 4).indices
+    corr, w = fm(source, fs, target, ft, idx)
+    ref_corr, ref_w = _cast_fine(fm.W, 0.15, 4, target, source, descriptor(ft), descriptor(fs))
+    torch.testing.assert_close(corr, ref_corr)
+    torch.testing.assert_close(w, ref_w)
+    assert bool((w > 0).any())
+    corr_d, w_d = default(source, fs, target, ft, idx)  # the default differs by rounding only
+    torch.testing.assert_close(corr_d, corr, rtol=0, atol=1e-12)
+    torch.testing.assert_close(w_d, w, rtol=0, atol=1e-12)
+
+
+def test_fine_matching_prior_radius_sq_gradcheck_and_errors():
+    torch.manual_seed(0)
+    fm = FineMatching(4, 3, k=3, radius=0.5, prior_radius_sq=0.2).double()
+    g = _gen(9)
+    target = torch.rand(6, 3, generator=g, dtype=D64) * 0.3
+    source = (target[:4] + 0.02 * torch.randn(4, 3, generator=g, dtype=D64)).requires_grad_(True)
+    idx = knn(source.detach(), target, 3).indices
+    fs = torch.randn(4, 4, generator=g, dtype=D64).requires_grad_(True)
+    ft = torch.randn(6, 4, generator=g, dtype=D64).requires_grad_(True)
+    assert gradcheck(lambda a, b, c: fm(a, b, target, c, idx), (source, fs, ft), fast_mode=True)
+    with pytest.raises(ValueError, match="prior_radius_sq"):
+        FineMatching(4, radius=0.15, prior_radius=0.3, prior_radius_sq=0.09)
+    with pytest.raises(ValueError, match="prior_radius_sq"):
+        FineMatching(4, radius=0.15, prior_radius_sq=0.0)

@@ -118,6 +118,122 @@ def test_radius_max_neighbors_none_is_max_count():
     np.testing.assert_array_equal((full < len(sup)).sum(axis=1), counts)
 
 
+# ---------------------------------------------------------------- radius_neighbors(order="index")
+
+
+def ball_query_ref(queries, supports, radius, k, ql=None, sl=None):
+    """pytorch3d ``ball_query`` + the authors' packing, by plain loops: for each query, walk the supports of its
+    cloud in index order and keep those with squared distance < radius**2 until k are kept; pad with
+    len(supports) (distance inf). k=None: the largest count."""
+    ql = np.array([len(queries)]) if ql is None else np.asarray(ql)
+    sl = np.array([len(supports)]) if sl is None else np.asarray(sl)
+    qo, so = np.r_[0, np.cumsum(ql)], np.r_[0, np.cumsum(sl)]
+    rows = []
+    for b in range(len(ql)):
+        for q in queries[qo[b]:qo[b + 1]]:
+            row = []
+            for j in range(so[b], so[b + 1]):
+                e = q - supports[j]
+                d2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
+                if d2 < radius * radius:
+                    row.append((j, d2))
+                    if k is not None and len(row) == k:
+                        break
+            rows.append(row)
+    if k is None:
+        k = max((len(r) for r in rows), default=0)
+    idx = np.full((len(queries), k), len(supports), dtype=np.int64)
+    dist = np.full((len(queries), k), np.inf)
+    for i, row in enumerate(rows):
+        for c, (j, d2) in enumerate(row):
+            idx[i, c], dist[i, c] = j, np.sqrt(d2)
+    return idx, dist
+
+
+@settings(deadline=None, max_examples=30)
+@given(
+    nq=st.integers(1, 120),
+    ns=st.integers(1, 120),
+    seed=st.integers(0, 2**32 - 1),
+    radius=st.floats(0.05, 1.5),
+    k=st.one_of(st.none(), st.integers(1, 40)),
+    grid=st.booleans(),
+)
+def test_radius_index_order_matches_ball_query(nq, ns, seed, radius, k, grid):
+    rng = np.random.default_rng(seed)
+    sup = _cloud(rng, ns)
+    qry = sup[rng.integers(0, ns, nq)] + rng.normal(0, 0.3, (nq, 3))
+    if grid:  # points on a lattice: many supports at exactly the radius (excluded: strict comparison)
+        sup, qry, radius = np.round(sup * 2), np.round(qry * 2), float(round(radius * 4)) + 1.0
+    idx, dist = radius_neighbors(qry, sup, radius, k, return_distances=True, order="index")
+    ref_i, ref_d = ball_query_ref(qry, sup, radius, k)
+    np.testing.assert_array_equal(idx, ref_i)
+    np.testing.assert_array_equal(dist, ref_d)
+
+
+@settings(deadline=None, max_examples=20)
+@given(seed=st.integers(0, 2**32 - 1), parts=st.integers(1, 4), n=st.integers(1, 200), k=st.integers(1, 24))
+def test_radius_index_order_packed_batches(seed, parts, n, k):
+    rng = np.random.default_rng(seed)
+    sl = split_lengths(n, parts, rng)  # zeros allowed: a cloud without supports gets padding rows
+    ql = split_lengths(n // 2 + 1, parts, rng)
+    sup = rng.uniform(0, 2, (n, 3))  # clouds overlap in space: only lengths separate them
+    qry = rng.uniform(0, 2, (int(ql.sum()), 3))
+    idx = radius_neighbors(qry, sup, 0.6, k, query_lengths=ql, support_lengths=sl, order="index")
+    np.testing.assert_array_equal(idx, ball_query_ref(qry, sup, 0.6, k, ql, sl)[0])
+    # every row: valid entries first, increasing, inside the query's cloud; then only padding
+    so, qo = np.r_[0, np.cumsum(sl)], np.r_[0, np.cumsum(ql)]
+    for b in range(parts):
+        rows = idx[qo[b]:qo[b + 1]]
+        valid = rows < n
+        assert (np.diff(valid.astype(int), axis=1) <= 0).all()
+        assert ((rows >= so[b]) & (rows < so[b + 1]) | ~valid).all()
+        v = np.where(valid, rows, np.iinfo(np.int64).max)
+        assert (np.diff(v, axis=1)[valid[:, 1:]] > 0).all()
+
+
+def test_radius_index_order_first_k_not_nearest_and_self_counted():
+    sup = np.array([[0.4, 0, 0], [0.3, 0, 0], [0.0, 0, 0], [0.5, 0, 0], [0.1, 0, 0]])
+    q = np.zeros((1, 3))
+    np.testing.assert_array_equal(radius_neighbors(q, sup, 0.5, 2), [[2, 4]])  # the 2 nearest
+    np.testing.assert_array_equal(radius_neighbors(q, sup, 0.5, 2, order="index"), [[0, 1]])  # the first 2
+    # strict radius: the support at exactly 0.5 is out (it is in for "nearest"); the query itself counts
+    np.testing.assert_array_equal(radius_neighbors(q, sup, 0.5, None, order="index"), [[0, 1, 2, 4]])
+    np.testing.assert_array_equal(radius_neighbors(q, sup, 0.5, None), [[2, 4, 1, 0, 3]])
+    idx, dist = radius_neighbors(sup, sup, 0.25, 4, order="index", return_distances=True)
+    np.testing.assert_array_equal(idx, [[0, 1, 3, 5], [0, 1, 3, 4], [2, 4, 5, 5], [0, 1, 3, 5], [1, 2, 4, 5]])
+    np.testing.assert_allclose(dist[1, :2], [0.1, 0.0], atol=1e-15)
+    assert np.isinf(dist[2, 2:]).all() and dist[2, 1] == pytest.approx(0.1)
+
+
+def test_radius_index_order_large_neighbourhoods_and_threads():
+    rng = np.random.default_rng(8)
+    sup = rng.uniform(-1, 1, (2500, 3))
+    idx = radius_neighbors(sup[:40], sup, 0.7, None, order="index")
+    assert idx.shape[1] > 64  # the argsort path
+    np.testing.assert_array_equal(idx, ball_query_ref(sup[:40], sup, 0.7, None)[0])
+    capped = radius_neighbors(sup[:40], sup, 0.7, 30, order="index")
+    np.testing.assert_array_equal(capped, idx[:, :30])
+    pts = grid_subsample(read_lidar(), 0.1).points
+    outs = []
+    for threads in (1, TWO):
+        with num_threads(threads):
+            outs.append(radius_neighbors(pts, pts, 0.3, 20, order="index", return_distances=True))
+    for a, b in zip(outs[0], outs[1]):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_radius_index_order_torch_and_bad_order():
+    torch = pytest.importorskip("torch")
+    sup = torch.rand(200, 3, dtype=torch.float32, generator=torch.Generator().manual_seed(0))
+    idx, dist = radius_neighbors(sup[:30], sup, 0.3, 8, order="index", return_distances=True)
+    assert idx.dtype == torch.int64 and dist.dtype == torch.float32
+    np.testing.assert_array_equal(idx.numpy(), ball_query_ref(sup[:30].double().numpy(), sup.double().numpy(),
+                                                              0.3, 8)[0])
+    with pytest.raises(ValueError, match="order must be one of"):
+        radius_neighbors(_P, _P, 0.2, 4, order="first")
+
+
 # ---------------------------------------------------------------- knn
 
 

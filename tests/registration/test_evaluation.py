@@ -12,6 +12,8 @@ from pcreg.data import RegistrationPair
 from pcreg.registration import BaseRegistrator, ICPRegistrator, RegistrationPipeline, RegistrationResult
 from pcreg.registration.evaluation import (
     DEFAULT_NUM_CORRESPONDENCES,
+    EVALUATION_CONVENTIONS,
+    EvaluationConvention,
     EvaluationReport,
     evaluate,
 )
@@ -183,3 +185,167 @@ def test_bad_inputs(pairs, kwargs, error, message):
 def test_from_dict_rejects_other_dicts():
     with pytest.raises(ValueError, match="lacks"):
         EvaluationReport.from_dict({"method": "x"})
+
+
+# ---------------------------------------------------------------------------------------------------------
+# conventions, FMR threshold, IR over all confident correspondences
+# ---------------------------------------------------------------------------------------------------------
+
+# a tiny raw 3DMatch benchmark: (target id, source id) per scene; (0, 1) is consecutive
+FAKE_SCENES = {"7-scenes-redkitchen": [(0, 1), (0, 2), (1, 3)], "sun3d-home_at": [(0, 2)]}
+
+
+def _block(i, j, M):
+    return f"{i} {j} 4\n" + "\n".join(" ".join(f"{v:.17g}" for v in row) for row in M) + "\n"
+
+
+@pytest.fixture
+def fake_3dmatch(tmp_path):
+    """Every fragment the same 50 points, ground truth identity, gt.info 1000 * I."""
+    from pcreg.io import write_points
+
+    pts = np.random.default_rng(0).uniform(-1, 1, (50, 3))
+    for scene, ids in FAKE_SCENES.items():
+        d = tmp_path / "3DMatch" / scene
+        d.mkdir(parents=True)
+        d.joinpath("gt.log").write_text("".join(_block(i, j, np.eye(4)) for i, j in ids))
+        d.joinpath("gt.info").write_text("".join(_block(i, j, 1000 * np.eye(6)) for i, j in ids))
+        for k in sorted({k for ij in ids for k in ij}):
+            write_points(tmp_path / "fragments" / scene / f"cloud_bin_{k}.ply", pts)
+    return tmp_path
+
+
+def _ir_outputs(n_pairs, residuals, weights=None):
+    """Identity poses whose keypoint correspondences have the given residuals (and weights)."""
+    w = np.ones(len(residuals)) if weights is None else weights
+    return [(np.eye(4), residuals, w, [0.1], True)] * n_pairs
+
+
+# 25 correspondences, 2 inliers (residual < 0.1): IR = 0.08, between the two papers' FMR thresholds
+IR_008 = [0.0, 0.05] + [0.5] * 23
+
+
+def test_conventions_resolve_to_their_thresholds_and_pair_lists(fake_3dmatch):
+    from pcreg.data.threedmatch import ThreeDMatchPairs
+
+    assert set(EVALUATION_CONVENTIONS) == {"cast", "mtpcr"}
+    cast, mtpcr = EVALUATION_CONVENTIONS["cast"], EVALUATION_CONVENTIONS["mtpcr"]
+    assert (cast.fmr_threshold, cast.pair_list, cast.non_consecutive) == (0.05, "cast", True)
+    assert (mtpcr.fmr_threshold, mtpcr.pair_list, mtpcr.non_consecutive) == (0.1, "mtpcr", True)
+    for c in (cast, mtpcr):
+        assert c.num_correspondences == ("all",) and c.inlier_threshold == 0.1
+        assert c.min_relative_confidence == 0.1 and c.pmr_threshold == 0.2 and c.protocol == "3dmatch"
+
+    every = ThreeDMatchPairs(fake_3dmatch, "3DMatch")
+    with pytest.warns(UserWarning, match="830 non-consecutive pairs"):
+        report = evaluate(FakeRegistrator(_ir_outputs(4, IR_008)), every, convention="mtpcr")
+    assert [r["name"] for r in report.records] == ["sun3d-home_at:0-2"]  # 7 scenes, non-consecutive
+    st = report.settings
+    assert st["convention"] == "mtpcr" and st["pair_list"] == "mtpcr" and st["non_consecutive"] is True
+    assert st["benchmark"] == "3DMatch" and st["protocols"] == ["3dmatch"]
+    assert st["fmr_threshold"] == 0.1 and st["num_correspondences"] == ["all"] and st["inlier_threshold"] == 0.1
+    assert report.summary["feature_match_recall"] == {"all": 0.0}  # IR 0.08 is not > 0.1
+    assert report.summary["protocols"]["3dmatch"]["recall"] == 1.0
+
+    with pytest.warns(UserWarning, match="1279 non-consecutive pairs"):
+        report = evaluate(FakeRegistrator(_ir_outputs(4, IR_008)), every, convention="cast")
+    assert [r["name"] for r in report.records] == ["7-scenes-redkitchen:0-2", "7-scenes-redkitchen:1-3",
+                                                   "sun3d-home_at:0-2"]
+    assert report.settings["pair_list"] == "cast" and report.settings["fmr_threshold"] == 0.05
+    assert report.summary["feature_match_recall"] == {"all": 1.0}  # IR 0.08 > 0.05
+    assert report.summary["inlier_ratio"]["all"] == pytest.approx(0.08)
+
+
+def test_convention_select(fake_3dmatch):
+    from pcreg.data.threedmatch import ThreeDMatchPairs
+
+    mtpcr = EVALUATION_CONVENTIONS["mtpcr"]
+    with pytest.warns(UserWarning):
+        ready = ThreeDMatchPairs(fake_3dmatch, "3DMatch", pair_list="mtpcr", non_consecutive=True)
+    assert mtpcr.select(ready) is ready  # already the convention's list
+    one_scene = ThreeDMatchPairs(fake_3dmatch, "3DMatch", scenes=["7-scenes-redkitchen"], max_points=20,
+                                 random_state=5)
+    narrowed = EVALUATION_CONVENTIONS["cast"].select(one_scene)  # the scenes selection stays
+    assert [m["name"] for m in narrowed.metadata] == ["7-scenes-redkitchen:0-2", "7-scenes-redkitchen:1-3"]
+    assert narrowed.seed == one_scene.seed and narrowed.max_points == 20 and narrowed.layout == one_scene.layout
+    pairs = [(np.zeros((5, 3)), np.zeros((5, 3)), np.eye(4))]
+    assert mtpcr.select(pairs) is pairs  # other pair sequences are scored as given
+    with pytest.warns(UserWarning):
+        cast_list = ThreeDMatchPairs(fake_3dmatch, "3DMatch", pair_list="cast")
+    with pytest.raises(ValueError, match="convention 'mtpcr' evaluates pair_list='mtpcr'.*pair_list='cast'"):
+        evaluate(FakeRegistrator(_ir_outputs(4, IR_008)), cast_list, convention="mtpcr")
+
+
+def test_fmr_threshold_changes_fmr(pairs):
+    outputs = _ir_outputs(3, IR_008)
+    default = evaluate(FakeRegistrator(outputs), pairs, num_correspondences=(25,))
+    assert default.settings["fmr_threshold"] == 0.05 and default.summary["feature_match_recall"]["25"] == 1.0
+    strict = evaluate(FakeRegistrator(outputs), pairs, num_correspondences=(25,), fmr_threshold=0.1)
+    assert strict.settings["fmr_threshold"] == 0.1 and strict.summary["feature_match_recall"]["25"] == 0.0
+    assert strict.summary["inlier_ratio"] == default.summary["inlier_ratio"] == {"25": pytest.approx(0.08)}
+    # an explicit argument wins over the convention's value
+    loose = evaluate(FakeRegistrator(outputs), pairs, protocol="kitti", convention="mtpcr", fmr_threshold=0.05)
+    assert loose.settings["fmr_threshold"] == 0.05 and loose.summary["feature_match_recall"]["all"] == 1.0
+    assert loose.settings["convention"] == "mtpcr" and loose.settings["pair_list"] is None
+
+
+def test_ir_over_all_confident_correspondences(pairs):
+    # weights 1, 0.9, 0.8, 0.05: "all" keeps the three above 0.1 x max (residuals 0, 0.05, 0.2) -> 2/3;
+    # IR@2 keeps the two most confident -> 1
+    outputs = [(np.eye(4), [0.0, 0.05, 0.2, 0.5], [1.0, 0.9, 0.8, 0.05], [0.1], True)]
+    report = evaluate(FakeRegistrator(outputs), pairs[:1], num_correspondences=("all", 2))
+    assert report.summary["inlier_ratio"] == {"all": pytest.approx(2 / 3), "2": 1.0}
+    assert report.settings["num_correspondences"] == ["all", 2]
+    md = report.to_markdown()
+    assert "IR / FMR (all confident correspondences)" in md and "IR@2 / FMR@2" in md
+
+
+def test_report_states_convention_and_thresholds(pairs, tmp_path):
+    report = evaluate(FakeRegistrator(_ir_outputs(3, IR_008)), pairs, protocol="kitti", convention="cast")
+    md = report.to_markdown()
+    assert "| convention" in md and "| cast: CAST's evaluator" in md
+    assert "FMR: IR > 0.05" in md and "PMR: PIR > 0.2" in md and "inlier distance 0.1" in md
+    back = EvaluationReport.from_json(report.to_json(tmp_path / "r.json"))
+    assert back.settings["convention"] == "cast" and back.settings["fmr_threshold"] == 0.05
+    assert "CAST's evaluator" in back.settings["convention_description"]
+    plain = evaluate(FakeRegistrator(OUTPUTS), pairs, num_correspondences=(2,)).to_markdown()
+    assert "none (pcreg defaults)" in plain and "FMR: IR > 0.05" in plain
+
+
+def test_3dlomatch_pairs_use_the_3dlomatch_protocol(fake_3dmatch):
+    from pcreg.data.threedmatch import ThreeDMatchPairs
+
+    (fake_3dmatch / "3DMatch").rename(fake_3dmatch / "3DLoMatch")
+    with pytest.warns(UserWarning, match="1726 non-consecutive pairs on 3DLoMatch"):
+        report = evaluate(FakeRegistrator(_ir_outputs(4, IR_008)), ThreeDMatchPairs(fake_3dmatch, "3DLoMatch"),
+                          convention="mtpcr")
+    assert report.summary["num_pairs"] == 3  # 3DLoMatch keeps 7-scenes-redkitchen
+    assert list(report.summary["protocols"]) == ["3dlomatch"]
+
+
+def test_custom_convention(pairs):
+    mine = EvaluationConvention("mine", "a stricter FMR", pair_list="cast", fmr_threshold=0.2,
+                                num_correspondences=(25,))
+    report = evaluate(FakeRegistrator(_ir_outputs(3, IR_008)), pairs, protocol="kitti", convention=mine)
+    assert report.settings["convention"] == "mine" and report.summary["feature_match_recall"] == {"25": 0.0}
+    with pytest.raises(ValueError, match="pair_list must be one of 'cast', 'mtpcr'"):
+        EvaluationConvention("x", "", pair_list="fcgf", fmr_threshold=0.1)
+    with pytest.raises(ValueError, match="fmr_threshold"):
+        EvaluationConvention("x", "", pair_list="cast", fmr_threshold=0.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, message",
+    [
+        ({"convention": "geotransformer"}, ValueError, "convention must be one of 'cast', 'mtpcr'"),
+        ({"convention": 3}, TypeError, "convention must be None, a name of EVALUATION_CONVENTIONS"),
+        ({"fmr_threshold": 0.0}, ValueError, "fmr_threshold"),
+        ({"fmr_threshold": 1.5}, ValueError, "fmr_threshold"),
+        ({"num_correspondences": ("every",)}, ValueError, "num_correspondences[0] must be a positive int or 'all'"),
+        ({"num_correspondences": (2, 2)}, ValueError, "twice"),
+    ],
+)
+def test_bad_convention_arguments(pairs, kwargs, error, message):
+    with pytest.raises(error) as exc:
+        evaluate(FakeRegistrator(OUTPUTS), pairs, **kwargs)
+    assert message in str(exc.value)

@@ -12,7 +12,9 @@ from pcreg.registration.learned import PRETRAINED, WEIGHTS_NAME, _weights_folder
 # Same toy network as tests/training/_toy.py: a thin KPConv-FPN, 400 points, one coarse block.
 TOY_BACKBONE = dict(num_stages=4, input_dim=1, init_dim=8, output_dim=16, kernel_size=15, group_norm=4,
                     voxel_size=0.3, radius_multiplier=3.0, sigma_multiplier=2.0, neighbor_limits=[10, 10, 10, 10])
-TOY_CONFIG = {"preset": "cpu-small", "max_points": 400, "num_blocks": 1, "orders": ["z"], "backbone": TOY_BACKBONE}
+TOY_CONFIG = {"preset": "cpu-small", "backbone": {**TOY_BACKBONE, "max_points": 400},
+              "coarse": {"num_blocks": 1, "orders": ["z"]}}
+TOY_RECIPE = {"preset": "cpu-small", "epochs": 1, "lr": 1e-3}
 VOXEL = 0.025
 
 
@@ -27,7 +29,8 @@ def _one_torch_thread():
 
 
 def toy(**params) -> MTPCRRegistrator:
-    kw = dict(config=TOY_CONFIG, voxel_size=VOXEL, epochs=1, lr=1e-3, device="cpu", verbose=0, random_state=0)
+    recipe = {**TOY_RECIPE, **params.pop("recipe", {})}
+    kw = dict(config=TOY_CONFIG, recipe=recipe, voxel_size=VOXEL, device="cpu", verbose=0, random_state=0)
     kw.update(params)
     return MTPCRRegistrator(**kw)
 
@@ -55,7 +58,7 @@ def fitted(pairs):
     import torch
 
     torch.set_num_threads(1)
-    return toy(max_steps_per_epoch=2, pretrain_epochs=0).fit(pairs)
+    return toy(recipe={"max_steps_per_epoch": 2, "pretrain_epochs": 0}).fit(pairs)
 
 
 @pytest.fixture(scope="module")
@@ -66,15 +69,68 @@ def saved(fitted, tmp_path_factory):
 def test_clone_and_params():
     from sklearn.base import clone
 
-    reg = toy(epochs=3)
+    reg = toy(recipe={"epochs": 3})
     params = reg.get_params()
-    assert params["epochs"] == 3 and params["config"] == TOY_CONFIG and params["voxel_size"] == VOXEL
+    assert params["recipe"]["epochs"] == 3 and params["config"] == TOY_CONFIG and params["voxel_size"] == VOXEL
     twin = clone(reg)
     assert twin is not reg and twin.get_params() == params
-    assert twin.set_params(lr=2e-4, max_time=5.0) is twin and twin.lr == 2e-4 and reg.lr == 1e-3
+    assert twin.set_params(recipe__lr=2e-4, max_time=5.0) is twin and twin.recipe.lr == 2e-4
+    assert reg.recipe["lr"] == 1e-3  # the original is untouched
     with pytest.raises(ValueError, match="invalid parameter 'nope'"):
         reg.set_params(nope=1)
-    assert "epochs=3" in repr(reg)
+    assert "'epochs': 3" in repr(reg)
+
+
+def test_nested_params_reach_into_the_trees():
+    from sklearn.base import clone
+
+    from pcreg.models import MTPCRConfig
+    from pcreg.training import TrainingRecipe
+
+    reg = MTPCRRegistrator()  # preset names: expanded to their trees by a nested set_params
+    reg.set_params(config__coarse__num_seeds=32, recipe__epochs=2)
+    assert isinstance(reg.config, MTPCRConfig) and reg.config.coarse.num_seeds == 32
+    assert reg.config.replace(coarse__num_seeds=48) == MTPCRConfig.preset("cpu-small")
+    assert reg.recipe == TrainingRecipe.preset("cpu-small", epochs=2)
+    deep = reg.get_params()
+    assert deep["config__coarse__num_seeds"] == 32 and deep["recipe__epochs"] == 2
+    twin = clone(reg)
+    assert twin.config is reg.config and twin.get_params() == reg.get_params()
+    with pytest.raises(ValueError, match="unknown CoarseConfig field 'bogus'"):
+        reg.set_params(config__coarse__bogus=1)
+    assert MTPCRRegistrator("3dmatch")._training_recipe() == TrainingRecipe.preset("3dmatch")
+
+
+def test_a_saved_folder_of_the_flat_format_still_loads(tmp_path):
+    """config.json of an earlier release: a flat config dict and the training parameters beside it."""
+    import json
+    import shutil
+
+    from pcreg.models import MTPCRConfig
+    from pcreg.training import TrainingRecipe
+
+    shipped = _weights_folder() / PRETRAINED["cpu-small"]
+    (tmp_path / "old").mkdir()
+    shutil.copy(shipped / WEIGHTS_NAME, tmp_path / "old" / WEIGHTS_NAME)
+    flat = {"angle_k": 3, "backbone": {"__dict__": {"group_norm": 8, "init_dim": 16, "input_dim": 1,
+            "kernel_size": 15, "neighbor_limits": [24, 24, 24, 24], "num_stages": 4, "output_dim": 32,
+            "radius_multiplier": 3.0, "sigma_multiplier": 2.0, "voxel_size": 0.3}}, "coarse_dim": 64,
+            "descriptor_dim": 32, "detector_k": 16, "filter_layers": 2, "filter_sigma": 1.0, "fine_descriptor_dim": 16,
+            "group_norm": 8, "hidden_dim": 64, "keypoint_embed_dim": 32, "keypoint_node_radius": 1.3416407864998738,
+            "local_matching_radius": 0.75, "loss": "cpu-small", "max_points": 4000, "overlap_threshold": 0.2,
+            "pretrain_feat_epochs": 1, "sigma_c": 1.8, "sigma_d": 4.8}
+    params = {"augmentation": None, "checkpoint_dir": None, "checkpoint_every": 100, "config": {"__dict__": flat},
+              "device": "auto", "epochs": 7, "grad_clip": 0.5, "lr": 5e-05, "lr_gamma": 0.8, "lr_step": 2,
+              "max_steps_per_epoch": 768, "max_time": None, "pretrain_epochs": 0, "random_state": 0, "verbose": 0,
+              "voxel_size": None, "weight_decay": 0.0001, "weights": None}
+    (tmp_path / "old" / "config.json").write_text(json.dumps({"class": "pcreg.registration.learned.MTPCRRegistrator",
+                                                              "params": params}))
+    reg = load(tmp_path / "old")
+    assert reg.config == MTPCRConfig.preset("cpu-small")
+    assert reg.recipe == TrainingRecipe(epochs=7, lr=5e-5, lr_gamma=0.8, lr_step=2, max_steps_per_epoch=768,
+                                        pretrain_epochs=0, overlap_threshold=0.2, loss="cpu-small")
+    back = load(reg.save(tmp_path / "new"))
+    assert back.get_params() == reg.get_params()
 
 
 def test_unfitted_raises(pairs, tmp_path):
@@ -137,7 +193,7 @@ def test_fit_needs_data_or_weights(tmp_path):
 
 
 def test_weights_of_another_config_raise(saved):
-    other = dict(TOY_CONFIG, coarse_dim=32)
+    other = {**TOY_CONFIG, "coarse": {**TOY_CONFIG["coarse"], "coarse_dim": 32}}
     with pytest.raises(ValueError, match="do not fit config"):
         toy(config=other, weights=saved).fit()
 
@@ -166,7 +222,7 @@ def test_from_pretrained_shipped(lidar_pair):
 
 
 def test_fit_unsupervised_changes_weights(saved, fitted, pairs):
-    reg = toy(weights=saved, pretrain_epochs=0)
+    reg = toy(weights=saved, recipe={"pretrain_epochs": 0})
     assert reg.fit_unsupervised([pairs[0].target, pairs[1].target], num_pairs=1) is reg
     assert len(reg.history_) == 1 and reg.history_[0]["steps"] == 1.0
     assert not same_weights(weights_of(reg), weights_of(fitted))
@@ -174,13 +230,18 @@ def test_fit_unsupervised_changes_weights(saved, fitted, pairs):
 
 
 @pytest.mark.parametrize("param, value, exc", [
-    ("device", "tpu", ValueError), ("device", 0, ValueError), ("augmentation", "strong", ValueError),
-    ("voxel_size", -1.0, ValueError), ("voxel_size", "2cm", TypeError), ("epochs", -2, ValueError),
+    ("device", "tpu", ValueError), ("device", 0, ValueError), ("recipe", {"augmentation": "strong"}, ValueError),
+    ("voxel_size", -1.0, ValueError), ("voxel_size", "2cm", TypeError), ("recipe", {"epochs": -2}, ValueError),
     ("random_state", -1, ValueError), ("config", "tiny", ValueError), ("config", 3, TypeError),
+    ("recipe", 3, TypeError),
 ])
 def test_bad_params_name_themselves(pairs, param, value, exc):
-    reg = toy(**{param: value})
-    match = "preset" if param == "config" and exc is ValueError else param
+    if param == "recipe":
+        reg = toy(recipe=value) if isinstance(value, dict) else toy().set_params(recipe=value)
+    else:
+        reg = toy(**{param: value})
+    match = "preset" if param == "config" and exc is ValueError else (
+        f"TrainingRecipe.{next(iter(value))}" if isinstance(value, dict) else param)
     with pytest.raises(exc, match=match):
         reg.fit(pairs)
 

@@ -371,3 +371,82 @@ PTS = np.random.default_rng(0).random((10, 3))
 def test_errors(call, exc, match):
     with pytest.raises(exc, match=match):
         call()
+
+
+# ---------------------------------------------------------------------------------------------------------
+# cell_alignment="world" (MT-PCR's serializer) against a brute-force reference
+# ---------------------------------------------------------------------------------------------------------
+
+
+def world_cells_ref(points, grid_size):
+    """floor(p / g) per coordinate, in the points' own precision, minus the per-axis minimum (plain loops)."""
+    pts = np.asarray(points)
+    g = pts.dtype.type(grid_size) if pts.dtype == np.float32 else float(grid_size)
+    cells = [[int(np.floor(pts.dtype.type(c) / g)) for c in p] for p in pts]
+    low = [min(c[j] for c in cells) for j in range(3)]
+    return np.array([[c[j] - low[j] for j in range(3)] for c in cells], dtype=np.int64)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_quantize_world_alignment_brute_force(dtype):
+    rng = np.random.default_rng(11)
+    pts = (rng.uniform(-1.3, 2.1, size=(400, 3))).astype(dtype)
+    pts[:5] = np.round(pts[:5] / 0.02) * 0.02  # points on (or next to) grid lines
+    q = quantize(pts, grid_size=0.02, cell_alignment="world")
+    ref = world_cells_ref(pts, 0.02)
+    assert np.array_equal(q.grid, ref) and q.depth == max(1, int(ref.max()).bit_length())
+    low = np.floor(pts.astype(np.float64).min(0) / 0.02)
+    assert np.allclose(q.origin, low * 0.02, atol=0.02)
+    assert not np.array_equal(quantize(pts, grid_size=0.02).grid, q.grid)  # "cloud" is another grid
+    # torch float32 computes floor(p / g) in float32, as torch does it
+    if dtype == np.float32:
+        t = torch.from_numpy(pts)
+        tq = quantize(t, grid_size=0.02, cell_alignment="world")
+        cells = torch.floor(t / 0.02).long()
+        assert torch.equal(tq.grid, cells - cells.min(0).values)
+
+
+def test_serialize_world_alignment_brute_force():
+    from ._reference import encode_ref  # the plain serializer of this folder
+
+    rng = np.random.default_rng(12)
+    pts = rng.uniform(0.013, 0.9, size=(300, 3))
+    s = serialize(pts, ("z", "hilbert"), grid_size=0.02, depth=None, cell_alignment="world")
+    grid = world_cells_ref(pts, 0.02)
+    for i, name in enumerate(("z", "hilbert")):
+        codes = encode_ref(grid, name, s.depth)
+        assert np.array_equal(s.codes[i], codes)
+        assert np.array_equal(s.order[i], np.array(sorted(range(len(codes)), key=lambda j: codes[j])))
+    check_permutations(s, pts)
+    # "z" codes do not depend on the depth once the cells fit
+    s16 = serialize(pts, "z", grid_size=0.02, depth=16, cell_alignment="world")
+    assert np.array_equal(s16.codes[0], s.codes[0])
+    # the default is unchanged
+    assert np.array_equal(serialize(pts, "z", grid_size=0.02).codes, serialize(pts, "z", grid_size=0.02, cell_alignment="cloud").codes)
+
+
+def test_world_alignment_batch_and_translation():
+    rng = np.random.default_rng(13)
+    a, b = rng.uniform(0, 1, size=(50, 3)), rng.uniform(100, 101, size=(40, 3))
+    batch = np.r_[np.zeros(50, int), np.full(40, 2)]
+    q = quantize(np.concatenate([a, b]), grid_size=0.1, batch=batch, cell_alignment="world")
+    assert np.array_equal(q.grid[:50], world_cells_ref(a, 0.1)) and np.array_equal(q.grid[50:], world_cells_ref(b, 0.1))
+    assert np.isnan(q.origin[1]).all() and q.origin.shape == (3, 3)
+    # moving a cloud by a multiple of the grid leaves its world cells unchanged
+    assert np.array_equal(quantize(a + 0.5, grid_size=0.25, cell_alignment="world").grid,
+                          quantize(a, grid_size=0.25, cell_alignment="world").grid)
+
+
+@pytest.mark.parametrize(
+    "call, exc, match",
+    [
+        (lambda: quantize(PTS, 0.1, cell_alignment="grid"), ValueError, "cell_alignment must be one of 'cloud', 'world'"),
+        (lambda: serialize(PTS, cell_alignment=None), TypeError, "cell_alignment must be a str"),
+        (lambda: quantize(PTS, depth=4, cell_alignment="world"), ValueError, "cell_alignment='world' .* needs one; pass grid_size"),
+        (lambda: quantize(PTS * 1e30, 1e-30, cell_alignment="world"), ValueError, "beyond int64"),
+        (lambda: serialize(PTS * 100, grid_size=0.1, depth=8, cell_alignment="world"), ValueError, "depth=8; increase depth"),
+    ],
+)
+def test_world_alignment_errors(call, exc, match):
+    with pytest.raises(exc, match=match):
+        call()

@@ -250,3 +250,32 @@ def test_integer_input_is_accepted():
 def test_devices_must_match():
     with pytest.raises(ValueError, match="one device"):
         kabsch(torch.zeros(5, 3, device="cuda"), torch.zeros(5, 3))
+
+
+def test_weight_eps_is_the_authors_weighted_svd_and_orthogonalize_changes_nothing_but_rounding():
+    """weights / (sum + eps) used as they are (CAST's weighted_svd), checked against the formula written out."""
+    import torch
+
+    rng = np.random.default_rng(3)
+    src = rng.normal(size=(40, 3))
+    T = random_transform(rng=4)
+    tgt = apply_transform(src, T) + rng.normal(0, 0.01, (40, 3))
+    w = rng.random(40)
+    ww = w / (w.sum() + 1e-5)
+    cs, ct = ww @ src, ww @ tgt
+    U, _, Vt = np.linalg.svd((src - cs).T @ (ww[:, None] * (tgt - ct)))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    expected = np.eye(4)
+    expected[:3, :3], expected[:3, 3] = R, ct - R @ cs
+    got = kabsch(src, tgt, w, weight_eps=1e-5)
+    np.testing.assert_allclose(got, expected, atol=1e-12)
+    assert np.abs(got - kabsch(src, tgt, w)).max() > 1e-9  # the shrunk centroids move the translation
+    both = kabsch(src, tgt, w, weight_eps=1e-5, orthogonalize=True)
+    np.testing.assert_allclose(both, got, atol=1e-12)
+    t = kabsch(torch.tensor(src), torch.tensor(tgt), torch.tensor(w), weight_eps=1e-5, orthogonalize=True)
+    np.testing.assert_allclose(t.numpy(), both, atol=1e-12)
+    with pytest.raises(ValueError, match="weight_eps"):
+        kabsch(src, tgt, w, weight_eps=-1.0)
+    with pytest.raises(TypeError, match="orthogonalize"):
+        kabsch(src, tgt, w, orthogonalize="yes")

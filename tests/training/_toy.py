@@ -8,7 +8,8 @@ TOY_BACKBONE = dict(num_stages=4, input_dim=1, init_dim=8, output_dim=16, kernel
                     voxel_size=0.3, radius_multiplier=3.0, sigma_multiplier=2.0, neighbor_limits=[10, 10, 10, 10])
 """A KPConv-FPN four times thinner than ``cpu-small``'s, at its 0.3 voxel."""
 
-TOY_CONFIG = {"preset": "cpu-small", "max_points": 400, "num_blocks": 1, "orders": ["z"], "backbone": TOY_BACKBONE}
+TOY_CONFIG = {"preset": "cpu-small", "backbone": {**TOY_BACKBONE, "max_points": 400},
+              "coarse": {"num_blocks": 1, "orders": ["z"]}}
 """MTPCRRegistrator ``config`` of the tests (about one second per training step on one busy core)."""
 
 DATA_VOXEL = 0.025
@@ -19,8 +20,7 @@ def toy_config():
     """The :class:`~pcreg.models.MTPCRConfig` of :data:`TOY_CONFIG`."""
     from pcreg.models import MTPCRConfig
 
-    d = dict(TOY_CONFIG)
-    return MTPCRConfig.preset(d.pop("preset"), **d)
+    return MTPCRConfig.from_dict(TOY_CONFIG)
 
 
 def toy_model(seed: int = 0, config=None):

@@ -18,7 +18,7 @@ def main(out: Path) -> None:
     import torch.distributed as dist
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-    from pcreg.training import Trainer, init_distributed
+    from pcreg.training import Trainer, TrainingRecipe, init_distributed
     from tests.training._toy import flat_weights, network_pairs, toy_model
 
     torch.set_num_threads(1)
@@ -26,7 +26,8 @@ def main(out: Path) -> None:
     assert world == 2, world
     model = toy_model(100 + rank)
     np.save(out / f"rank{rank}_initial.npy", flat_weights(model))
-    trainer = Trainer(model, epochs=2, pretrain_epochs=1, lr=1e-3, checkpoint_dir=out / "run", verbose=0,
+    recipe = TrainingRecipe(epochs=2, pretrain_epochs=1, lr=1e-3, loss="cpu-small", overlap_threshold=0.2)
+    trainer = Trainer(model, recipe, checkpoint_dir=out / "run", verbose=0,
                       random_state=0, max_time=1e6)  # max_time: the ranks agree on time every step
     history = trainer.fit(network_pairs(2))
     np.save(out / f"rank{rank}_final.npy", flat_weights(model))

@@ -7,12 +7,18 @@ import pytest
 import torch
 
 from pcreg.models import MTPCRConfig
-from pcreg.training import CHECKPOINT_NAME, Trainer, load_checkpoint, save_checkpoint
+from pcreg.training import CHECKPOINT_NAME, Trainer, TrainingRecipe, load_checkpoint, save_checkpoint
 from pcreg.training import loop as loop_mod
 
 from ._toy import flat_weights, toy_config, toy_model
 
-RECIPE = dict(epochs=2, pretrain_epochs=1, lr=1e-3, verbose=0, random_state=3)
+RECIPE = dict(recipe=TrainingRecipe(epochs=2, pretrain_epochs=1, lr=1e-3, loss="cpu-small", overlap_threshold=0.2),
+              verbose=0, random_state=3)
+
+
+def recipe(**changes) -> TrainingRecipe:
+    """The toy runs' recipe with some fields changed."""
+    return TrainingRecipe(loss="cpu-small", overlap_threshold=0.2).replace(**changes)
 
 
 def _same_state(a, b) -> bool:
@@ -73,57 +79,85 @@ def test_resume_is_exact(toy_pairs, tmp_path, monkeypatch):
 def one_step_run(tmp_path_factory, toy_pairs):
     folder = tmp_path_factory.mktemp("run")
     torch.set_num_threads(1)
-    trainer = Trainer(toy_model(0), epochs=1, max_steps_per_epoch=1, checkpoint_dir=folder, verbose=0)
+    trainer = Trainer(toy_model(0), recipe(epochs=1, max_steps_per_epoch=1), checkpoint_dir=folder, verbose=0)
     trainer.fit(toy_pairs)
     return folder
 
 
 def test_checkpoint_content(one_step_run):
     ckpt = load_checkpoint(one_step_run / CHECKPOINT_NAME)
-    assert ckpt["format"] == "pcreg-mtpcr-checkpoint-1"
+    assert ckpt["format"] == "pcreg-mtpcr-checkpoint-2"
+    assert ckpt["recipe"] == recipe(epochs=1, max_steps_per_epoch=1).to_dict() and ckpt["random_state"] == 0
     assert ckpt["config"] == toy_config().to_dict()
     assert ckpt["state"]["global_step"] == 1 and len(ckpt["state"]["history"]) == 1
     assert sorted(p.name for p in one_step_run.iterdir()) == [CHECKPOINT_NAME]
 
 
 def test_resume_with_other_config_raises(one_step_run, toy_pairs):
-    other = toy_model(0, toy_config().replace(coarse_dim=32))
-    trainer = Trainer(other, epochs=1, max_steps_per_epoch=1, checkpoint_dir=one_step_run, verbose=0)
-    with pytest.raises(ValueError, match=r"another model configuration \(differs in \['coarse_dim'\]\)"):
+    other = toy_model(0, toy_config().replace(coarse__coarse_dim=32))
+    trainer = Trainer(other, recipe(epochs=1, max_steps_per_epoch=1), checkpoint_dir=one_step_run, verbose=0)
+    with pytest.raises(ValueError, match=r"another model configuration \(differs in \['coarse.coarse_dim'\]\)"):
         trainer.fit(toy_pairs, resume=True)
 
 
-def test_resume_across_inference_only_fields_and_older_configs(one_step_run, toy_pairs, tmp_path):
-    """pose_hypotheses never touches a training step; a config saved before a field existed takes its default."""
-    ckpt = load_checkpoint(one_step_run / CHECKPOINT_NAME)
-    for name in MTPCRConfig.INFERENCE_FIELDS:  # as written before these fields existed
-        del ckpt["config"][name]
-    save_checkpoint(ckpt, tmp_path / CHECKPOINT_NAME)
-    model = toy_model(0, toy_config().replace(pose_hypotheses=0))
-    trainer = Trainer(model, epochs=1, max_steps_per_epoch=1, checkpoint_dir=tmp_path, verbose=0)
+def test_resume_across_inference_only_fields(one_step_run, toy_pairs, tmp_path):
+    """The inference section never touches a training step: a run resumes across it."""
+    model = toy_model(0, toy_config().replace(inference__pose="svd"))
+    trainer = Trainer(model, recipe(epochs=1, max_steps_per_epoch=1), checkpoint_dir=one_step_run, verbose=0)
     history = trainer.fit(toy_pairs, resume=True)  # the finished run resumes to itself
     assert len(history) == 1 and trainer.state.global_step == 1
 
 
+def test_resume_from_a_checkpoint_of_the_flat_format(one_step_run, toy_pairs, tmp_path):
+    """A checkpoint of an earlier release (flat config, the Trainer's former arguments) still resumes."""
+    ckpt = load_checkpoint(one_step_run / CHECKPOINT_NAME)
+    flat = {"backbone": {k: v for k, v in ckpt["config"]["backbone"].items() if k != "max_points"},
+            "max_points": 400, "hidden_dim": 64, "group_norm": 8, "coarse_dim": 64, "num_blocks": 1,
+            "orders": ["z"], "sigma_c": 1.8, "sigma_d": 4.8, "detector_k": 16, "keypoint_embed_dim": 32,
+            "descriptor_dim": 32, "keypoint_node_radius": ckpt["config"]["keypoints"]["node_radius"],
+            "filter_sigma": 1.0, "filter_layers": 2, "local_matching_radius": 0.75, "fine_descriptor_dim": 16,
+            "pretrain_feat_epochs": 1, "overlap_threshold": 0.2, "loss": "cpu-small"}
+    old = {**ckpt, "format": "pcreg-mtpcr-checkpoint-1", "config": flat,
+           "recipe": {"epochs": 1, "lr": 1e-4, "weight_decay": 1e-4, "lr_step": 5, "lr_gamma": 0.9, "grad_clip": 0.5,
+                      "pretrain_epochs": None, "random_state": 0, "max_steps_per_epoch": 1}}
+    old.pop("random_state")
+    save_checkpoint(old, tmp_path / CHECKPOINT_NAME)
+    trainer = Trainer(toy_model(5), recipe(epochs=2, max_steps_per_epoch=1), checkpoint_dir=tmp_path, verbose=0)
+    history = trainer.fit(toy_pairs, resume=True)
+    assert len(history) == 2 and trainer.state.global_step == 2
+    with pytest.raises(ValueError, match=r"other training settings \(\['lr'\]\)"):
+        Trainer(toy_model(5), recipe(epochs=2, max_steps_per_epoch=1, lr=1e-3), checkpoint_dir=tmp_path,
+                verbose=0).fit(toy_pairs, resume=True)
+
+
+def test_the_scheduler_also_steps_every_lr_step_iterations(toy_pairs):
+    trainer = Trainer(toy_model(0), recipe(epochs=1, max_steps_per_epoch=3, lr_step=1, lr_gamma=0.5,
+                                           lr_step_iterations=2), verbose=0)
+    history = trainer.fit(toy_pairs)
+    # one step after iteration 2, one at the epoch's end: 1e-4 * 0.5 ** 2
+    assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(2.5e-5)
+    assert history[0]["lr"] == pytest.approx(5e-5)  # recorded before the epoch-end step
+
+
 def test_resume_with_other_recipe_raises(one_step_run, toy_pairs):
-    trainer = Trainer(toy_model(0), epochs=1, max_steps_per_epoch=1, lr=5e-4, checkpoint_dir=one_step_run, verbose=0)
+    trainer = Trainer(toy_model(0), recipe(epochs=1, max_steps_per_epoch=1, lr=5e-4), checkpoint_dir=one_step_run, verbose=0)
     with pytest.raises(ValueError, match=r"other training settings \(\['lr'\]\)"):
         trainer.fit(toy_pairs, resume=True)
 
 
 def test_resume_needs_checkpoint_dir(toy_pairs):
     with pytest.raises(ValueError, match="resume=True needs checkpoint_dir"):
-        Trainer(toy_model(0), epochs=1, verbose=0).fit(toy_pairs, resume=True)
+        Trainer(toy_model(0), recipe(epochs=1), verbose=0).fit(toy_pairs, resume=True)
 
 
 def test_resume_must_be_a_flag(toy_pairs, tmp_path):
-    trainer = Trainer(toy_model(0), epochs=1, checkpoint_dir=tmp_path, verbose=0)
+    trainer = Trainer(toy_model(0), recipe(epochs=1), checkpoint_dir=tmp_path, verbose=0)
     with pytest.raises(TypeError, match="resume must be True or False"):
         trainer.fit(toy_pairs, resume="no")  # a truthy string must not resume
 
 
 def test_resume_without_checkpoint_starts_fresh(toy_pairs, tmp_path):
-    trainer = Trainer(toy_model(0), epochs=1, max_steps_per_epoch=1, checkpoint_dir=tmp_path / "new", verbose=0)
+    trainer = Trainer(toy_model(0), recipe(epochs=1, max_steps_per_epoch=1), checkpoint_dir=tmp_path / "new", verbose=0)
     history = trainer.fit(toy_pairs, resume=True)
     assert len(history) == 1 and trainer.state.global_step == 1
     assert (tmp_path / "new" / CHECKPOINT_NAME).is_file()
@@ -131,7 +165,7 @@ def test_resume_without_checkpoint_starts_fresh(toy_pairs, tmp_path):
 
 def test_teacher_forcing_then_pose(toy_pairs, monkeypatch):
     model = toy_model(0)
-    trainer = Trainer(model, epochs=2, pretrain_epochs=1, max_steps_per_epoch=1, verbose=0)
+    trainer = Trainer(model, recipe(epochs=2, pretrain_epochs=1, max_steps_per_epoch=1), verbose=0)
     seen = []
     forward, criterion_forward = model.forward, trainer.criterion.forward
     masks = []
@@ -162,7 +196,7 @@ def test_same_random_state_same_weights(toy_pairs):
     a, b = toy_model(0), toy_model(0)
     start = flat_weights(a)
     for m in (a, b):
-        Trainer(m, epochs=1, max_steps_per_epoch=2, pretrain_epochs=0, lr=1e-3, random_state=5, verbose=0).fit(toy_pairs)
+        Trainer(m, recipe(epochs=1, max_steps_per_epoch=2, pretrain_epochs=0, lr=1e-3), random_state=5, verbose=0).fit(toy_pairs)
     assert _same_state(a, b)
     assert not np.array_equal(flat_weights(a), start)
 
@@ -173,9 +207,8 @@ def test_data_order_depends_on_random_state_and_epoch():
 
 
 @pytest.mark.parametrize("param, value, exc", [
-    ("epochs", -1, ValueError), ("lr", 0.0, ValueError), ("lr_gamma", 1.5, ValueError), ("grad_clip", 0, ValueError),
     ("checkpoint_every", 0, ValueError), ("max_time", -1.0, ValueError), ("random_state", 1.5, TypeError),
-    ("pretrain_epochs", "1", TypeError),
+    ("recipe", 3, TypeError), ("recipe", "modelnet", ValueError),
 ])
 def test_bad_parameters_name_themselves(param, value, exc):
     with pytest.raises(exc, match=param):
@@ -185,7 +218,7 @@ def test_bad_parameters_name_themselves(param, value, exc):
 def test_bad_training_data(toy_pairs):
     from pcreg.data import RegistrationPair
 
-    trainer = Trainer(toy_model(0), epochs=1, verbose=0)
+    trainer = Trainer(toy_model(0), recipe(epochs=1), verbose=0)
     with pytest.raises(ValueError, match="train has no pairs"):
         trainer.fit([])
     p = toy_pairs[0]
