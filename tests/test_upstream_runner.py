@@ -305,3 +305,36 @@ def test_bad_arguments_fail_with_a_named_argument(tmp_path):
         ur.synthetic_pair("eth")
     with pytest.raises(TypeError, match="model"):
         ur.run_upstream(torch.nn.Linear(1, 1), np.zeros((5, 3)), np.zeros((5, 3)))
+
+
+def test_group_norm_patch_builds_a_small_network_and_is_undone():
+    _needs(MTPCR_DIR, "models/models/mtpcr.py")
+    ur.load_upstream(MTPCR_DIR, "mtpcr")
+    wrapper = ur._LOADED[(str(MTPCR_DIR.resolve()), "mtpcr")].modules["models.kpconv.modules"].GroupNorm
+    original = wrapper.__init__
+    small = {"init_dim": 8, "input_dim_f": 64, "input_dim_c": 128}
+    model, cfg = ur.build_upstream_model(MTPCR_DIR, "mtpcr", "3dmatch", overrides=small, group_norm=4)
+    assert wrapper.__init__ is original and cfg.pcreg_runner.group_norm == 4
+    groups = {m.num_groups for m in model.modules() if isinstance(m, torch.nn.GroupNorm)}
+    assert groups == {4} and model.backbone.encoder1_1.KPConv.weights.shape == (15, 1, 8)
+    ref, src, T = ur.synthetic_pair("3dmatch", 400, seed=5)
+    run = ur.run_upstream(model, ref, src, T)
+    assert torch.isfinite(run.output["refined_transform"]).all()
+    with pytest.raises(ValueError, match="group_norm"):
+        ur.build_upstream_model(MTPCR_DIR, "mtpcr", "3dmatch", overrides=small, group_norm=0)
+
+
+def test_load_upstream_file_runs_the_data_loaders_with_the_standins(tmp_path):
+    _needs(MTPCR_DIR, "models/models/mtpcr.py")
+    before = set(sys.modules)
+    kitti = ur.load_upstream_file(MTPCR_DIR, "mtpcr", "data/kitti_data.py")
+    leaked = sorted(n for n in set(sys.modules) - before
+                    if n.split(".")[0] in ("models", "data", "MinkowskiEngine", "pytorch3d"))
+    assert leaked == [] and str(MTPCR_DIR.resolve()) not in sys.path
+    pts = np.array([[5.0, 0, 0, 0], [5.05, 0, 0, 0], [0.5, 0, 0, 0], [0, 6.0, 0, 0], [0, 7.0, -4.0, 0]], np.float32)
+    pts.tofile(tmp_path / "scan.bin")
+    out = kitti.read_kitti_bin_voxel(str(tmp_path / "scan.bin"), npoints=10, voxel_size=0.2)
+    # one point per 0.2 voxel (first occurrence), then range > 3 m and z > -3.5
+    assert out.tolist() == [[5.0, 0.0, 0.0], [0.0, 6.0, 0.0]]
+    with pytest.raises(FileNotFoundError, match="relative_path"):
+        ur.load_upstream_file(MTPCR_DIR, "mtpcr", "../outside.py")

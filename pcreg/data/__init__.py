@@ -50,12 +50,13 @@ if TYPE_CHECKING:
     )
     from .scan_pairs import ScanPairs, overlap_ratio
     from .synthetic import KINECT_NOISE, SyntheticScenes, render_depth
-    from .threedmatch import THREEDMATCH_LAYOUTS, ThreeDMatchPairs
+    from .threedmatch import THREEDMATCH_LAYOUTS, THREEDMATCH_PAIR_LISTS, ThreeDMatchPairList, ThreeDMatchPairs
 
 _LAZY = {
     "ScanPairs": "scan_pairs", "overlap_ratio": "scan_pairs",
     "SyntheticScenes": "synthetic", "KINECT_NOISE": "synthetic", "render_depth": "synthetic",
     "ThreeDMatchPairs": "threedmatch", "THREEDMATCH_LAYOUTS": "threedmatch",
+    "ThreeDMatchPairList": "threedmatch", "THREEDMATCH_PAIR_LISTS": "threedmatch",
     "KITTIPairs": "kitti", "KITTI_SPLITS": "kitti", "KITTI_EXCLUDED_PAIRS": "kitti",
     "select_kitti_pairs": "kitti", "read_kitti_calib": "kitti", "read_kitti_poses": "kitti",
     "read_kitti_list": "kitti", "write_kitti_list": "kitti",

@@ -5,6 +5,8 @@
   sections :class:`~pcreg.nn.backbone.BackboneConfig`, :class:`~pcreg.models.config.CoarseConfig`,
   :class:`~pcreg.models.config.KeypointConfig`, :class:`~pcreg.models.config.FineConfig`,
   :class:`~pcreg.models.config.InferenceConfig`) and its presets (:data:`~pcreg.models.config.PRESETS`).
+- :mod:`pcreg.models.upstream`: the authors' checkpoints (MT-PCR, CAST) read and mapped onto the
+  upstream-exact presets (:func:`~pcreg.models.upstream.load_upstream`, ``MTPCR.from_upstream``).
 
 Importing this package imports torch.
 """
@@ -21,10 +23,8 @@ from .config import (
     MTPCRConfig,
 )
 from .mtpcr import MTPCR, MTPCRInputs, MTPCROutput
+from .upstream import UNUSED_BY_DESIGN, UPSTREAM_PRESETS, load_upstream
 
-CONFIG_PRESETS = PRESETS
-"""The same dict as :data:`PRESETS` (its former name)."""
-
-__all__ = ["MTPCR", "MTPCRConfig", "MTPCRInputs", "MTPCROutput", "PRESETS", "CONFIG_PRESETS", "BackboneConfig",
+__all__ = ["MTPCR", "MTPCRConfig", "MTPCRInputs", "MTPCROutput", "PRESETS", "BackboneConfig",
            "CoarseConfig", "KeypointConfig", "FineConfig", "InferenceConfig", "KEYPOINT_NODE_RADIUS_3DMATCH",
-           "KEYPOINT_NODE_RADIUS_KITTI"]
+           "KEYPOINT_NODE_RADIUS_KITTI", "UPSTREAM_PRESETS", "UNUSED_BY_DESIGN", "load_upstream"]

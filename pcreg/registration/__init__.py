@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 from .base import BaseRegistrator, RegistrationResult, as_points, load
 from .classical import FPFHRansacRegistrator, ICPRegistrator
-from .evaluation import EvaluationReport, evaluate
+from .evaluation import EVALUATION_CONVENTIONS, EvaluationConvention, EvaluationReport, evaluate
 from .pipeline import RegistrationPipeline
 from .voting import VotingRegistrator
 
@@ -24,6 +24,8 @@ __all__ = [
     "ICPRegistrator",
     "MTPCRRegistrator",
     "EvaluationReport",
+    "EvaluationConvention",
+    "EVALUATION_CONVENTIONS",
     "evaluate",
     "as_points",
     "load",

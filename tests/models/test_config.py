@@ -111,3 +111,43 @@ def test_unknown_section_type_is_a_type_error():
         MTPCRConfig(PRESETS["cpu-small"].backbone, coarse=3)
     with pytest.raises(ValueError, match="unknown backbone preset"):
         MTPCRConfig("modelnet")
+
+
+def test_keypoint_and_fine_sections_default_to_their_modules_defaults():
+    """Where a section field is a module argument under another name, the defaults still agree."""
+    from pcreg.nn.compatibility import CompatibilityGraphFilter
+    from pcreg.nn.keypoints import KeypointDetector
+    from pcreg.nn.matching import FineMatching, KeypointMatching
+
+    kp, fine = KeypointConfig(), FineConfig()
+    pairs = [
+        (KeypointDetector, {"embed_dim": "embed_dim", "descriptor_dim": "descriptor_dim", "sigma_bias": "sigma_bias"}),
+        (KeypointMatching, {"top_k": "top_k", "top_k_scope": "top_k_scope", "learnable": "learnable",
+                            "feature_bias": "feature_bias"}),
+        (CompatibilityGraphFilter, {"filter_layers": "num_layers", "filter_bias": "unary_bias",
+                                    "detach_filter_inputs": "detach_points",
+                                    "filter_sigma_parameter": "sigma_as_parameter"}),
+    ]
+    for module, names in pairs:
+        defaults = _defaults(module.__init__)
+        for field, arg in names.items():
+            assert getattr(kp, field) == defaults[arg], f"{module.__name__}.{arg} vs KeypointConfig.{field}"
+    defaults = _defaults(FineMatching.__init__)
+    assert (fine.k, fine.prior_radius_sq) == (defaults["k"], defaults["prior_radius_sq"])
+
+
+def test_the_authors_presets_differ_from_pcregs_only_in_named_options():
+    authors, own = PRESETS["3dmatch"], PRESETS["pcreg-3dmatch"]
+    assert authors.backbone.input_voxel_size == 0.02 and authors.voxel_size == 0.02
+    assert authors.backbone.voxel_size == own.backbone.voxel_size == 0.025
+    assert (authors.coarse.seed_criterion, own.coarse.seed_criterion) == ("below", "above")
+    assert (authors.inference.pose, PRESETS["kitti"].inference.pose, own.inference.pose) == ("ransac", "svd",
+                                                                                               "hypotheses")
+    assert PRESETS["cast-3dmatch"].coarse.block == "geometric" and authors.coarse.block == "hybrid"
+    assert PRESETS["cast-3dmatch"].voxel_size == 0.025  # CAST voxelizes its data at the model voxel
+    numbers = ("num_blocks", "d_model", "num_heads", "num_seeds", "sigma_c", "spot_k", "coarse_dim")
+    assert all(getattr(authors.coarse, n) == getattr(own.coarse, n) for n in numbers)
+    from pcreg.training import RECIPES
+
+    assert RECIPES["3dmatch"].epochs == 6 and RECIPES["3dmatch"].lr_step_iterations == 5000
+    assert RECIPES["kitti"].epochs == 40 and RECIPES["kitti"].lr_step_iterations is None

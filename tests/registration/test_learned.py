@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -308,3 +310,36 @@ def test_unreadable_weights_file(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not torch")
     with pytest.raises(ValueError, match="not a readable weights file"):
         toy(weights=tmp_path / "junk.pt").fit()
+
+
+def test_the_shipped_weights_give_the_demo_pose(lidar_pair):
+    """The shipped cpu-small network on the bundled pair: the pose the demo has always printed."""
+    reg = MTPCRRegistrator.from_pretrained("cpu-small", verbose=0, device="cpu")
+    expected = np.array([[0.9999756217, 0.006970420014, -0.000389114663, 0.441122740507],
+                         [-0.006971633993, 0.999970555305, -0.00321128522, 0.137426927686],
+                         [0.000366719178, 0.003213919699, 0.999994754791, -0.028100684285],
+                         [0.0, 0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(reg.predict(lidar_pair.source, lidar_pair.target), expected, atol=1e-6)
+
+
+def test_from_upstream_registers_a_pair_with_a_checkpoint_written_by_the_authors_code(tmp_path):
+    """The fixture's checkpoint (written by the authors' network) as a fitted Registrator: register, save, load."""
+    import json
+
+    from pcreg.models import MTPCRConfig
+
+    data = Path(__file__).resolve().parents[1] / "models" / "data"
+    with np.load(data / "upstream_fixture.npz", allow_pickle=False) as z:
+        config = MTPCRConfig.from_dict(json.loads(str(z["config_json"]))).replace(inference__pose="ransac")
+        points = {side: z[f"pyramid/{side}/points/0"] for side in ("ref", "src")}
+    reg = MTPCRRegistrator.from_upstream(data / "upstream_fixture.pth", config, device="cpu", verbose=0)
+    assert reg.config is config and reg.config.inference.pose == "ransac"  # the authors' 3DMatch inference
+    result = reg.register(points["src"], points["ref"])
+    R = result.transformation[:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
+    back = load(reg.save(tmp_path / "authors"))
+    np.testing.assert_array_equal(back.predict(points["src"], points["ref"]), result.transformation)
+    with pytest.raises(FileNotFoundError, match="no upstream checkpoint"):
+        MTPCRRegistrator.from_upstream(tmp_path / "missing.pth.tar")
+    with pytest.raises(ValueError, match="not upstream-exact"):
+        MTPCRRegistrator.from_upstream(data / "upstream_fixture.pth", "cpu-small")
