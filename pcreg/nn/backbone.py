@@ -332,8 +332,10 @@ class ResidualBlock(nn.Module):
         group_norm: number of groups.
         strided: the queries differ from the supports (downsampling).
         bias: biases in the three Linear layers and the KPConv (the authors' code: True).
-        kpconv_normalization, kernel_disposition, kpconv_init, kpconv_distance: of the KPConv, see
-            :class:`KPConvBlock`.
+        kpconv_normalization: the KPConv's normalisation (see :class:`KPConvBlock`).
+        kernel_disposition: the KPConv's kernel points (see :class:`KPConvBlock`).
+        kpconv_init: the KPConv's initialisation (see :class:`KPConvBlock`).
+        kpconv_distance: the KPConv's influence distances (see :class:`KPConvBlock`).
         pool_padding: the strided shortcut's :func:`max_pool` ``padding``: ``"ignore"`` (default) or
             ``"zero"`` (the authors' code).
 
@@ -781,9 +783,14 @@ class KPConvFPN(nn.Module):
         group_norm: GroupNorm groups (must divide ``init_dim // 2`` and every width, and ``output_dim``
             with ``decoder_norm``).
         num_stages: L >= 3.
-        bias, kpconv_normalization, pool_padding, decoder_norm, kernel_disposition, kpconv_init,
-            kpconv_distance: the options of :class:`BackboneConfig` (defaults: pcreg's function; the
-            authors' values are :data:`UPSTREAM_OPTIONS`).
+        bias: biases in every Linear and KPConv (an option of :class:`BackboneConfig`; the authors' values of
+            this and the next options are :data:`UPSTREAM_OPTIONS`).
+        kpconv_normalization: see :class:`BackboneConfig`.
+        pool_padding: see :class:`BackboneConfig`.
+        decoder_norm: see :class:`BackboneConfig`.
+        kernel_disposition: see :class:`BackboneConfig`.
+        kpconv_init: see :class:`BackboneConfig`.
+        kpconv_distance: see :class:`BackboneConfig`.
 
     Shape:
         - Input: features (N_0, input_dim), a :class:`Pyramid` with L levels
