@@ -53,7 +53,7 @@ harness only, while the network is constructed:
 Nothing else is patched: the network computes upstream's function at those widths. The weights are rounded to
 float32 before the upstream run (the checkpoint is float32, like the authors' files), so the stages are float64
 results of exactly the weights the test loads. ``upstream_fixture.npz`` holds the pcreg configuration
-(``MTPCRConfig.to_dict()`` JSON), upstream's pyramid of a 500-point pair (1 m views of the indoor sweep; per cloud,
+(``MTPCRConfig.to_dict()`` JSON), upstream's pyramid of a 500-point pair (the bundled LiDAR pair, cropped and scaled: :data:`FIXTURE_CROP`; per cloud,
 upstream's layout, float64), the detector neighbourhoods and every stage of the table (those over
 :data:`FIXTURE_FLOAT32_ABOVE` values stored in float32, a relative storage error of at most 6e-8, inside the
 1e-6 tolerance; the others in float64); ``upstream_fixture.pth`` is the checkpoint in upstream's format (the
@@ -110,6 +110,8 @@ RTOL = 1e-6
 
 TINY = 1e-30
 
+FIXTURE_CROP, FIXTURE_SCALE = 12.0, 0.1
+"""The fixture's pair: the bundled LiDAR frames within 12 m of the sensor, scaled by 0.1 (a 1.2 m scene)."""
 INDOOR_SCAN = Path(os.environ.get("PCREG_DATA", "/work/shared/data")) / "indoor" / "octomap_scan_m.npy"
 
 FIXTURE_INIT_DIM = 8
@@ -124,7 +126,6 @@ FIXTURE_POINTS = 500
 FIXTURE_FLOAT32_ABOVE = 4096
 """Fixture stages with more values than this are stored in float32 (to fit 5 MB), the others in float64."""
 
-FIXTURE_GEOMETRY = (1.0, 0.6)
 """Ball radius and offset (m) of the fixture pair's two views (smaller than the parity run's 2.2 / 1.0)."""
 
 NUM_LEVELS = {"3dmatch": 4, "kitti": 5}
@@ -184,16 +185,29 @@ def _rotation(rng: np.random.Generator, degrees: float) -> np.ndarray:
     return np.eye(3) + math.sin(a) * k + (1 - math.cos(a)) * k @ k
 
 
-def raw_pair(dataset: str, seed: int = 0, radius: float = 2.2,
-             offset: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+def raw_pair(dataset: str, seed: int = 0, radius: float = 2.2, offset: float = 1.0, *,
+             synthetic: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
     """A real raw pair ``(target, source, T_target_source, description)`` at the dataset's scale (float64).
 
     3DMatch: two overlapping balls (``radius``, centres ``offset`` apart) of the indoor sweep
     ``octomap_scan_m.npy``, every scan point in at most one view (a random half each), 3 mm noise, the source
     moved by 25 deg about a random axis and about 0.3 m. KITTI: the bundled LiDAR pair
-    (``pcreg.data.load_lidar_pair``). A runner synthetic scene when the data is missing.
+    (``pcreg.data.load_lidar_pair``). With ``synthetic`` (the fixture, which stores only data pcreg already
+    bundles): that LiDAR pair cropped and scaled to 3DMatch's size. A runner synthetic scene when the data is
+    missing.
     """
     rng = np.random.default_rng(seed)
+    if synthetic:  # the fixture: the LiDAR pair bundled with pcreg (MIT), a crop scaled to 3DMatch's size
+        from pcreg.data import load_lidar_pair
+
+        pair = load_lidar_pair()
+        keep = lambda p: p[np.linalg.norm(p, axis=1) < FIXTURE_CROP]  # noqa: E731
+        T = np.asarray(pair.T_target_source, np.float64).copy()
+        T[:3, 3] *= FIXTURE_SCALE
+        return (keep(np.asarray(pair.target, np.float64)) * FIXTURE_SCALE,
+                keep(np.asarray(pair.source, np.float64)) * FIXTURE_SCALE, T,
+                f"the bundled LiDAR pair within {FIXTURE_CROP:g} m of the sensor, scaled by {FIXTURE_SCALE:g} "
+                "(3DMatch's size)")
     if dataset == "kitti":
         try:
             from pcreg.data import load_lidar_pair
@@ -898,7 +912,7 @@ def round_weights(model, dtype=torch.float32) -> None:
 def run_preset(preset: str, upstream_dir: str, *, width: str, points: int, seed: int, workdir: Path,
                init_dim: int | None = None, group_norm: int | None = None, float32_weights: bool = False,
                preprocessing: bool = True, keep: bool = False, ransac_filter: bool = True,
-               pair_geometry: tuple[float, float] | None = None) -> PresetResult:
+               pair_geometry: tuple[float, float] | None = None, synthetic: bool = False) -> PresetResult:
     kind, dataset = PRESETS[preset]
     info = []
     t0 = time.perf_counter()
@@ -918,7 +932,7 @@ def run_preset(preset: str, upstream_dir: str, *, width: str, points: int, seed:
                 f"{dict(up_cfg.pcreg_runner.overrides)}{patch}"
                 f": {n_values:,} values; checkpoint {ckpt.name} loaded by pcreg.models.upstream.load_upstream "
                 f"({t_build:.1f} s)")
-    target_raw, source_raw, T, description = raw_pair(dataset, seed, *(pair_geometry or ()))
+    target_raw, source_raw, T, description = raw_pair(dataset, seed, *(pair_geometry or ()), synthetic=synthetic)
     rng = np.random.default_rng(seed + 1)
     data_voxel = float(up_cfg.data.voxel_size)
     target = level0(target_raw, dataset, data_voxel, points, rng)
@@ -1016,7 +1030,7 @@ def write_fixture(path: Path, upstream_dir: str, *, seed: int, preset: str = "3d
     with tempfile.TemporaryDirectory() as tmp:
         res = run_preset(preset, upstream_dir, width="reduced", points=points, seed=seed, workdir=Path(tmp),
                          init_dim=FIXTURE_INIT_DIM, group_norm=FIXTURE_GROUP_NORM, float32_weights=True,
-                         preprocessing=False, keep=True, ransac_filter=False, pair_geometry=FIXTURE_GEOMETRY)
+                         preprocessing=False, keep=True, ransac_filter=False, synthetic=True)
         d = res.data
         ckpt_path = path.with_suffix(".pth")
         path.parent.mkdir(parents=True, exist_ok=True)
