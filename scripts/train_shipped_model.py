@@ -2,10 +2,13 @@
 
 Training data (nothing of the held-out benchmark data):
 - ``SyntheticScenes`` (seed 1): indoor-like rooms seen by two virtual depth cameras, metres, 2.5 cm voxels;
-- ``ScanPairs`` (seed 2) cut from the real scans bunny, dragon, kitten, hippo1, autzen and lion of
-  ``/work/shared/data`` (each centred and scaled to a bounding-box diagonal of 1, voxel 1/80).
-Held out: the bundled LiDAR pair, the scans armadillo and building, and the synthetic seeds used by
-``benchmarks/bench_accuracy.py``. Rotations up to ``--max-rotation`` degrees, overlaps 10-90 %.
+- ``ScanPairs`` (seed 2) cut from the ``"train"`` scans of ``benchmarks/real_scans.json`` (read from
+  ``$PCREG_DATA``, default ``/work/shared/data``): one ``ScanPairs`` per scan, in the scan's own unit (centred),
+  resampled at the scan's own registration voxel, which each pair carries in ``extras["voxel_size"]`` and by
+  which the registrator scales it to the network's voxel; ``--num-scan`` pairs shared evenly among the scans.
+Held out: the ``"validation"`` and ``"test"`` scans of that file (``scripts/validate_shipped_model.py``,
+``benchmarks/bench_accuracy.py``), the bundled LiDAR pair (in no split), and the synthetic seeds of those
+scripts. Rotations up to ``--max-rotation`` degrees, overlaps 10-90 %.
 
 Each run trains for at most ``--hours`` and checkpoints (atomically) into ``--run``; run the same command
 again to continue exactly where it stopped. ``--export`` writes the current weights as a Registrator
@@ -38,17 +41,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from _common import markdown_table, set_threads, write_report, write_text_atomic  # noqa: E402
+from _scans import data_folder, load_split, scan_names, scan_voxels  # noqa: E402
 
-DATA = Path(os.environ.get("PCREG_DATA", "/work/shared/data"))
-TRAIN_SCANS = {
-    "bunny": "objects/StanfordBunny.ply",
-    "dragon": "objects/ChineseDragon-10kv.off",
-    "kitten": "objects/kitten.xyz",
-    "hippo": "objects/hippo1.ply",
-    "autzen": "outdoor/autzen_trim_xyz.npy",
-    "lion": "outdoor/lion_takanawa_xyz.npy",
-}
-SCAN_VOXEL = 1.0 / 80.0  # registration voxel of a diagonal-1 scan (as benchmarks/bench_classical.py)
+TRAIN_SCANS = scan_names("train")
+"""Names of the training scans: the ``"train"`` split of ``benchmarks/real_scans.json``."""
 RECIPE = dict(epochs=23, lr=3e-4, weight_decay=1e-4, lr_step=2, lr_gamma=0.8, grad_clip=0.5, pretrain_epochs=1,
               checkpoint_every=100, random_state=0, max_steps_per_epoch=None)
 RUN_SETTINGS = ("checkpoint_every", "random_state")
@@ -66,12 +62,25 @@ RUN_CHANGES = {5000: "the 'cpu-small' loss preset weights the pose term 0.01 ins
                      "its gradient drowned the matching terms' under clipping; see docs/guide/losses.md)"}
 
 
-def load_scan(path: Path) -> np.ndarray:
-    from pcreg.io import read_points
+def scan_training_pairs(num_pairs: int, max_rotation: float, *, seed: int = 2, scans: dict | None = None):
+    """``num_pairs`` training pairs from the ``"train"`` scans, shared evenly (the first scans take the rest).
 
-    pts = np.asarray(read_points(path), dtype=np.float64)
-    pts = pts - (pts.min(axis=0) + pts.max(axis=0)) / 2
-    return np.ascontiguousarray(pts / np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
+    One :class:`~pcreg.data.ScanPairs` per scan (``scans``: ``{name: (points, voxel)}``, default
+    ``load_split("train")``), in the scan's own unit and resampled at its own voxel, seeded by ``(seed, k)``
+    for the ``k``-th scan; pairs are named ``"<scan>:<i>"`` and carry the voxel in ``extras["voxel_size"]``.
+    """
+    from pcreg.data import ScanPairs
+
+    scans = load_split("train") if scans is None else scans
+    base, extra = divmod(num_pairs, len(scans))
+    parts = []
+    for k, (name, (points, voxel)) in enumerate(scans.items()):
+        n = base + (k < extra)
+        if n:
+            parts.append(ScanPairs(points, num_pairs=n, overlap_range=(0.1, 0.9), voxel_size=voxel,
+                                   max_rotation=max_rotation, random_state=np.random.default_rng([seed, k]),
+                                   names=[name]))
+    return Concat(*parts)
 
 
 class Concat:
@@ -98,20 +107,23 @@ def training_data(num_synthetic: int, num_scan: int, max_rotation: float, *, poo
                   synthetic_seed: int = 1, scan_seed: int = 2, scale_jitter: tuple[float, float] | None = None):
     """The training pairs (``pool`` times the pairs of one epoch) and the trainer's validation pairs.
 
-    ``scale_jitter=(low, high)`` stretches every scan pair by per-axis factors in that range
-    (``RandomScale(per_axis=True)``, drawn afresh each epoch): shapes the six scans do not have.
+    The scan pairs are :func:`scan_training_pairs` of the ``"train"`` split. ``scale_jitter=(low, high)``
+    stretches every scan pair by per-axis factors in that range (``RandomScale(per_axis=True)``, drawn afresh
+    each epoch): shapes the training scans do not have.
     """
-    from pcreg.data import AugmentedPairs, RandomScale, ScanPairs, SyntheticScenes
+    from pcreg.data import AugmentedPairs, RandomScale, SyntheticScenes
 
     synthetic = SyntheticScenes(pool * num_synthetic, overlap_range=(0.1, 0.9), max_rotation=max_rotation,
                                 random_state=synthetic_seed)
-    scans = {name: load_scan(DATA / rel) for name, rel in TRAIN_SCANS.items()}
-    scan_pairs = ScanPairs(scans, num_pairs=pool * num_scan, overlap_range=(0.1, 0.9), voxel_size=SCAN_VOXEL,
-                           max_rotation=max_rotation, random_state=scan_seed)
-    if scale_jitter is not None:
-        scan_pairs = AugmentedPairs(scan_pairs, RandomScale(*scale_jitter, per_axis=True), random_state=scan_seed)
+    parts = [synthetic]
+    if num_scan:
+        scan_pairs = scan_training_pairs(pool * num_scan, max_rotation, seed=scan_seed)
+        if scale_jitter is not None:
+            scan_pairs = AugmentedPairs(scan_pairs, RandomScale(*scale_jitter, per_axis=True),
+                                        random_state=scan_seed)
+        parts.append(scan_pairs)
     validation = SyntheticScenes(24, overlap_range=(0.3, 0.9), max_rotation=max_rotation, random_state=11)
-    return Concat(synthetic, scan_pairs), validation
+    return Concat(*parts), validation
 
 
 def _curve_rows(history: list[dict], phase: int) -> list[list]:
@@ -198,6 +210,11 @@ def main(argv=None) -> int:
     for flag, seed in (("--synthetic-seed", args.synthetic_seed), ("--scan-seed", args.scan_seed)):
         if seed in held_out:
             ap.error(f"{flag} {seed} is a seed of held-out pairs (11, 12, 100-399): pick another")
+    if args.export is None and args.num_scan:
+        try:  # before torch: a missing data folder is an error of the command, not a traceback
+            data_folder()
+        except FileNotFoundError as exc:
+            ap.error(str(exc))
     recipe = {**RECIPE, **args.recipe}
     if args.pool > 1 and "max_steps_per_epoch" not in args.recipe:  # a new subset of the pool, the usual size
         recipe["max_steps_per_epoch"] = args.num_synthetic + args.num_scan
@@ -234,7 +251,8 @@ def main(argv=None) -> int:
                "state": {k: ckpt["state"][k] for k in ("epoch", "position", "global_step")},
                "history": ckpt["state"]["history"], "data": {"synthetic": args.num_synthetic, "scan": args.num_scan,
                                                              "max_rotation": args.max_rotation,
-                                                             "scans": sorted(TRAIN_SCANS), "pool": args.pool,
+                                                             "scans": sorted(TRAIN_SCANS),
+                                                             "scan_voxels": scan_voxels("train"), "pool": args.pool,
                                                              "synthetic_seed": args.synthetic_seed,
                                                              "scan_seed": args.scan_seed,
                                                              "scale_jitter": args.scale_jitter}}

@@ -6,17 +6,21 @@ post-processing) must not look at those. This script measures on *validation* pa
 like the benchmark's, from data the benchmark never uses:
 
 - *real scans* (``--scans``): :class:`pcreg.data.ScanPairs` (seeds 300+), ``--per-scan`` pairs per scan and
-  band. The default is ``hippo2``, the one scan that neither training nor the benchmark uses (a second scan of
-  the object of the training scan ``hippo1``, so only partly unseen). ``--scans in-training`` validates on new
-  crops of the six training scans instead (bunny, dragon, kitten, hippo, autzen, lion), which the first
-  sessions did: it rewards fitting those objects and, for the choice of 8 against 16 phase-2 epochs, pointed
-  the other way from the unseen test scans (see ``docs/benchmarks.md``);
+  band, cut as the benchmark's (resampled at twice the median spacing, noise 0.2 resampling voxels) from each
+  scan in its own unit (centred), which MT-PCR registers at the scan's own voxel of
+  ``benchmarks/real_scans.json``; the classical voxel (ICP, RTE) is that voxel, but at least 1.5 resampling
+  voxels. The default is the ``"validation"`` split of that file (``held-out`` is another name for it): scans
+  of several sensors that neither training nor the benchmark uses (``hippo2`` is a second scan of the object
+  of the training scan ``hippo``, so only partly unseen). ``--scans train`` (or ``in-training``) validates on
+  new crops of the training scans instead: it rewards fitting those scans and, for the choice of 8 against 16
+  phase-2 epochs, pointed the other way from the unseen test scans (see ``docs/benchmarks.md``);
 - *synthetic*: :class:`pcreg.data.SyntheticScenes` seed 11 (30-90 %: the trainer's per-epoch validation set)
   and seed 12 (10-30 %), ``--synthetic`` pairs. Training draws its scenes from other seeds.
 
 For each model: recall of MT-PCR alone and of MT-PCR + ICP (pcreg's point-to-plane ICP at the classical voxel),
-with the benchmark's success rule (RRE < 15 deg, RTE < 12 classical voxels). The defaults (24 hippo2 and 48
-synthetic pairs per band, both bands) are the set that chose the shipped weights. With 48 pairs a recall
+with the benchmark's success rule (RRE < 15 deg, RTE < 12 classical voxels). The defaults are 24 pairs per
+validation scan and 48 synthetic pairs per band, both bands (the shipped weights were chosen on 24 hippo2
+pairs, then scaled to a diagonal of 1 and registered at 1/80 of it). With 48 pairs a recall
 near 70 % has a standard error of about 3 pairs: differences of a few pairs are noise. ``--pairs-json`` writes every
 pair's errors, for a failure analysis.
 
@@ -38,19 +42,40 @@ os.environ.setdefault("NUMBA_THREADING_LAYER", "omp")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from _common import markdown_table, set_threads, write_text_atomic  # noqa: E402
-from train_shipped_model import TRAIN_SCANS  # noqa: E402
+from _scans import data_folder, load_scan, scan_names, split_table  # noqa: E402
 
-HELD_OUT_SCANS = ("hippo2",)  # in no training pairs and no test pairs
-TRAINING_SCANS = tuple(TRAIN_SCANS)
-SCAN_SETS = {"held-out": HELD_OUT_SCANS, "in-training": TRAINING_SCANS}
+HELD_OUT_SCANS = scan_names("validation")  # in no training pairs and no test pairs
+TRAINING_SCANS = scan_names("train")
+SCAN_SETS = {"validation": HELD_OUT_SCANS, "held-out": HELD_OUT_SCANS, "train": TRAINING_SCANS,
+             "in-training": TRAINING_SCANS}
+MIN_RATIO = 1.5  # classical voxel: at least 1.5 resampling voxels of the pair (as bench_classical.py)
 
 
 def validation_pairs(scans: tuple[str, ...], per_scan: int, synthetic: int, bands: list[str], max_rotation: float):
-    """{(dataset, band): [(pair, classical voxel, MT-PCR data voxel)]}, built as the benchmark's test pairs."""
-    from bench_accuracy import make_pairs
+    """{(dataset, band): [(pair, classical voxel, MT-PCR data voxel)]}, built as the benchmark's test pairs.
 
-    return make_pairs(synthetic, max_rotation, scans=scans, scan_seed=300, synthetic_seed=11,
-                      per_scan=per_scan, bands=tuple(bands))
+    Real scans: ``ScanPairs`` seeded ``300 + 10 * band + k`` for the ``k``-th scan, in the scan's own unit;
+    MT-PCR's voxel is the scan's of ``real_scans.json``, the classical one that voxel or 1.5 resampling
+    voxels, whichever is larger. Synthetic: ``SyntheticScenes`` seeds 11 + band, as the benchmark's.
+    """
+    from bench_accuracy import BANDS, SYNTHETIC_VOXEL
+
+    from pcreg.data import ScanPairs, SyntheticScenes
+
+    loaded = {name: load_scan(name) for name in scans}
+    groups = {}
+    for b, (band, rng) in enumerate(BANDS.items()):
+        if band not in bands:
+            continue
+        items = []
+        for k, (name, (points, voxel)) in enumerate(loaded.items()):
+            sp = ScanPairs(points, num_pairs=per_scan, overlap_range=rng, max_rotation=max_rotation,
+                           random_state=300 + 10 * b + k, names=[name])
+            items.extend((p, max(voxel, MIN_RATIO * p.extras["voxel_size"]), voxel) for p in sp)
+        groups[("real scans", band)] = items
+        syn = SyntheticScenes(synthetic, overlap_range=rng, max_rotation=max_rotation, random_state=11 + b)
+        groups[("synthetic", band)] = [(p, 1.5 * SYNTHETIC_VOXEL, SYNTHETIC_VOXEL) for p in syn]
+    return groups
 
 
 def evaluate(reg, groups, vote: bool = False) -> tuple[dict, list[dict]]:
@@ -91,8 +116,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights", type=Path, default=None, help="Registrator folder (default: the shipped one)")
     ap.add_argument("--checkpoint", type=Path, nargs="+", default=[], help="training checkpoints (last.pt) instead")
-    ap.add_argument("--scans", nargs="+", default=["held-out"],
-                    help="scan names, or 'held-out' (hippo2, the default) or 'in-training' (the six training scans)")
+    ap.add_argument("--scans", nargs="+", default=["validation"],
+                    help="scan names of benchmarks/real_scans.json, or 'validation' (that split, the default; also "
+                         "'held-out') or 'train' (the training scans; also 'in-training')")
     ap.add_argument("--per-scan", type=int, default=24, help="real-scan pairs per scan and band")
     ap.add_argument("--synthetic", type=int, default=48, help="synthetic pairs per band")
     ap.add_argument("--pairs-json", type=Path, default=None, help="write every pair's errors there (JSON)")
@@ -109,16 +135,24 @@ def main(argv=None) -> int:
     if args.pose_hypotheses is not None and args.pose_hypotheses < 0:
         ap.error("--pose-hypotheses must be >= 0")
     scans = tuple(name for entry in args.scans for name in SCAN_SETS.get(entry, (entry,)))
-    from bench_accuracy import HELD_OUT_SCANS as TEST_SCANS
-    from bench_classical import OTHER_SCANS, SCANS
+    from bench_accuracy import HELD_OUT_SCANS as BENCH_TEST_SCANS
 
-    if set(scans) & set(TEST_SCANS):
-        ap.error(f"--scans: {sorted(set(scans) & set(TEST_SCANS))} are the benchmark's test scans; validate on others")
-
-    known = {**SCANS, **OTHER_SCANS}
+    test_scans = set(scan_names("test")) | set(BENCH_TEST_SCANS)
+    if set(scans) & test_scans:
+        ap.error(f"--scans: {sorted(set(scans) & test_scans)} are the benchmark's test scans; validate on others")
+    table = split_table()["scans"]
+    unsplit = sorted(name for name in scans if name in table and table[name]["split"] is None)
+    if unsplit:
+        ap.error(f"--scans: {unsplit} are in no split of benchmarks/real_scans.json (the demo's pair); "
+                 "validate on others")
+    known = sorted(HELD_OUT_SCANS + TRAINING_SCANS)
     unknown = [name for name in scans if name not in known]
     if unknown:
-        ap.error(f"--scans: unknown {unknown}; use 'held-out', 'in-training' or scan names from {sorted(known)}")
+        ap.error(f"--scans: unknown {unknown}; use 'validation', 'train' or scan names from {known}")
+    try:
+        data_folder()
+    except FileNotFoundError as exc:
+        ap.error(str(exc))
 
     set_threads(args.threads)
     from pcreg.registration import MTPCRRegistrator, load
