@@ -102,5 +102,6 @@ def write_text_atomic(target: Path, text: str) -> Path:
     fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
     with os.fdopen(fd, "w") as fh:
         fh.write(text)
+    os.chmod(tmp, 0o644)  # mkstemp makes it owner-only; a report is for everyone to read
     os.replace(tmp, target)
     return target

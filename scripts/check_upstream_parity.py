@@ -1006,7 +1006,8 @@ def ransac_filter_check(preset, up_model, up_cfg, model, config, run, reference,
         stack.enter_context(ur._set_attr(up_model, "ransac_filter", threshold))
         run2 = ur.run_upstream(up_model, target, source, T, pyramid=run.pyramid)
         stack.enter_context(ur._set_attr(model, "config", config.replace(inference__pose="ransac",
-                                                                          inference__ransac_filter=threshold)))
+                                                                          inference__ransac_filter=threshold
+                                                                          / config.backbone.voxel_size)))
         stack.enter_context(ur._set_attr(model, "_coarse_ransac", lambda *a, **k: fixed.to(torch.float64)))
         got2, _ = run_pcreg(model, inputs)
     ref2 = upstream_stages(run2, kind, levels, blocks)

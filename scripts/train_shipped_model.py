@@ -104,14 +104,17 @@ class Concat:
 
 
 def training_data(num_synthetic: int, num_scan: int, max_rotation: float, *, pool: int = 1,
-                  synthetic_seed: int = 1, scan_seed: int = 2, scale_jitter: tuple[float, float] | None = None):
+                  synthetic_seed: int = 1, scan_seed: int = 2, scale_jitter: tuple[float, float] | None = None,
+                  so3: bool = False):
     """The training pairs (``pool`` times the pairs of one epoch) and the trainer's validation pairs.
 
     The scan pairs are :func:`scan_training_pairs` of the ``"train"`` split. ``scale_jitter=(low, high)``
     stretches every scan pair by per-axis factors in that range (``RandomScale(per_axis=True)``, drawn afresh
-    each epoch): shapes the training scans do not have.
+    each epoch): shapes the training scans do not have. ``so3``: every pair's source is turned about its
+    centroid by a uniform (Haar) random rotation, drawn afresh each epoch, so the pairs' rotations are uniform
+    on SO(3) whatever ``max_rotation`` (the validation pairs then have any rotation too).
     """
-    from pcreg.data import AugmentedPairs, RandomScale, SyntheticScenes
+    from pcreg.data import AugmentedPairs, RandomScale, RandomTransform, SyntheticScenes
 
     synthetic = SyntheticScenes(pool * num_synthetic, overlap_range=(0.1, 0.9), max_rotation=max_rotation,
                                 random_state=synthetic_seed)
@@ -122,8 +125,12 @@ def training_data(num_synthetic: int, num_scan: int, max_rotation: float, *, poo
             scan_pairs = AugmentedPairs(scan_pairs, RandomScale(*scale_jitter, per_axis=True),
                                         random_state=scan_seed)
         parts.append(scan_pairs)
-    validation = SyntheticScenes(24, overlap_range=(0.3, 0.9), max_rotation=max_rotation, random_state=11)
-    return Concat(*parts), validation
+    validation = SyntheticScenes(24, overlap_range=(0.3, 0.9), max_rotation=180.0 if so3 else max_rotation,
+                                 random_state=11)
+    pairs = Concat(*parts)
+    if so3:
+        pairs = AugmentedPairs(pairs, RandomTransform(None, center="centroid"), random_state=synthetic_seed + 100)
+    return pairs, validation
 
 
 def _curve_rows(history: list[dict], phase: int) -> list[list]:
@@ -174,6 +181,8 @@ def main(argv=None) -> int:
     ap.add_argument("--num-synthetic", type=int, default=384)
     ap.add_argument("--num-scan", type=int, default=384)
     ap.add_argument("--max-rotation", type=float, default=60.0)
+    ap.add_argument("--so3", action="store_true",
+                    help="turn every training pair's source by a uniform random rotation (the SO(3) variant)")
     ap.add_argument("--pool", type=int, default=1,
                     help="draw each epoch's pairs from POOL times as many (new pairs every epoch)")
     ap.add_argument("--synthetic-seed", type=int, default=1, help="seed of the SyntheticScenes training pairs")
@@ -255,7 +264,7 @@ def main(argv=None) -> int:
                                                              "scan_voxels": scan_voxels("train"), "pool": args.pool,
                                                              "synthetic_seed": args.synthetic_seed,
                                                              "scan_seed": args.scan_seed,
-                                                             "scale_jitter": args.scale_jitter}}
+                                                             "scale_jitter": args.scale_jitter, "so3": args.so3}}
         if parent is not None:
             log["warm_start"] = _phases(parent)
             for ph in log["warm_start"]:
@@ -266,7 +275,7 @@ def main(argv=None) -> int:
         return 0
     train, validation = training_data(args.num_synthetic, args.num_scan, args.max_rotation, pool=args.pool,
                                       synthetic_seed=args.synthetic_seed, scan_seed=args.scan_seed,
-                                      scale_jitter=args.scale_jitter)
+                                      scale_jitter=args.scale_jitter, so3=args.so3)
     t0 = time.time()
     reg.fit(train, validation=validation, resume=True)
     for rec in reg.history_:

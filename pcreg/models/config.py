@@ -297,29 +297,49 @@ class InferenceConfig(ConfigSection):
     Attributes:
         pose: ``"svd"`` (one weighted SVD over the keypoint correspondences, as trained), ``"hypotheses"``
             (the candidate of :func:`pcreg.solvers.local_hypotheses` under which most dense points overlap),
-            or ``"ransac"`` (the authors' option: RANSAC over the coarse node correspondences, then the
-            keypoint correspondences farther than ``ransac_filter`` under its pose get weight 0 before the SVD).
+            or ``"ransac"`` (pcreg's seeded :func:`pcreg.solvers.ransac` over ``ransac_correspondences``, its
+            pose used as ``ransac_mode`` says; the authors' 3DMatch option is ``"coarse"`` with ``"filter"``).
+            When RANSAC finds no pose, the weighted SVD of ``"svd"`` is used.
         num_hypotheses: candidates of ``pose="hypotheses"`` (24).
         hypothesis_neighbors: keypoint correspondences per local hypothesis (16).
         ransac_iterations: RANSAC iterations (the authors: 50000).
-        ransac_threshold: RANSAC inlier distance (0.05 m).
-        ransac_top_k: RANSAC uses the ``ransac_top_k`` coarse correspondences of highest score (250).
-        ransac_filter: keypoint-correspondence filter distance under the RANSAC pose (0.1 m).
+        ransac_threshold: RANSAC inlier distance, in backbone voxels (``backbone.voxel_size``; the authors'
+            3DMatch: 2, i.e. 0.05 m).
+        ransac_top_k: RANSAC uses the ``ransac_top_k`` correspondences of highest score (250): the coarse score
+            of a node pair, the inlier weight of a keypoint correspondence.
+        ransac_filter: keypoint-correspondence filter distance under the RANSAC pose, in backbone voxels (the
+            authors' 3DMatch: 4, i.e. 0.1 m; ``"filter"`` only).
+        ransac_correspondences: what RANSAC samples: ``"coarse"`` (the authors': the mutual-nearest node pairs
+            of the coarse scores) or ``"keypoints"`` (the keypoint correspondences, virtual point to anchor,
+            those of positive inlier weight, the best ``ransac_top_k`` by weight).
+        ransac_mode: what RANSAC's pose does: ``"filter"`` (the authors': the keypoint correspondences farther
+            than ``ransac_filter`` under it get weight 0, then the weighted SVD gives the initial pose) or
+            ``"pose"`` (it is the initial pose itself, refitted by Kabsch on its inliers; the keypoint weights
+            stay as predicted).
     """
 
     pose: str = "hypotheses"
     num_hypotheses: int = 24
     hypothesis_neighbors: int = 16
     ransac_iterations: int = 50000
-    ransac_threshold: float = 0.05
+    ransac_threshold: float = 2.0
     ransac_top_k: int = 250
-    ransac_filter: float = 0.1
+    ransac_filter: float = 4.0
+    ransac_correspondences: str = "coarse"
+    ransac_mode: str = "filter"
+
+    #: values of ``ransac_correspondences`` and ``ransac_mode`` (the authors' first)
+    RANSAC_CORRESPONDENCES: ClassVar[tuple[str, ...]] = ("coarse", "keypoints")
+    RANSAC_MODES: ClassVar[tuple[str, ...]] = ("filter", "pose")
 
     def validate(self) -> None:
         check_option(self.pose, "InferenceConfig.pose", POSE_METHODS)
         _positive_ints(self, ("num_hypotheses", "ransac_iterations", "ransac_top_k"))
         _positive_ints(self, ("hypothesis_neighbors",), low=3)
         _positive_floats(self, ("ransac_threshold", "ransac_filter"))
+        check_option(self.ransac_correspondences, "InferenceConfig.ransac_correspondences",
+                     self.RANSAC_CORRESPONDENCES)
+        check_option(self.ransac_mode, "InferenceConfig.ransac_mode", self.RANSAC_MODES)
 
 
 @dataclass(frozen=True)
@@ -540,7 +560,7 @@ def _upstream(dataset: str, network: str) -> MTPCRConfig:
     radius = 0.75 if kitti else 0.15
     fine = FineConfig(local_matching_radius=radius, prior_radius_sq=radius, svd_eps=1e-5, orthogonalize=True,
                       compose="refine")
-    inference = InferenceConfig(pose="svd" if kitti else "ransac", ransac_filter=0.1)
+    inference = InferenceConfig(pose="svd" if kitti else "ransac")
     return MTPCRConfig(BACKBONES[f"{network}-{dataset}"], coarse, keypoints, fine, inference)
 
 

@@ -102,7 +102,7 @@ class MTPCROutput:
 
     Attributes:
         transform: (4, 4) final ``T_target_source``.
-        initial_transform: (4, 4) pose from the keypoint correspondences.
+        initial_transform: (4, 4) initial pose (from the keypoint correspondences, as ``inference.pose`` chooses it).
         converged: False when a stage had too few or degenerate correspondences (the transform is then the
             last pose that could be solved, the identity at worst).
         target_superpoints: (Nc, 3). source_superpoints: (Mc, 3).
@@ -396,20 +396,27 @@ class MTPCR(nn.Module):
         inlier_w = torch.sigmoid(inlier_logits)
         eye = torch.eye(4, dtype=dtype, device=t_nd.device)
         converged = True
+        T_r = None  # the RANSAC pose (eval mode, pose="ransac"), None when not asked for or not found
         if not self.training and inf.pose == "ransac" and len(kidx) >= 3:
-            T_r = self._coarse_ransac(corr, scores.detach(), t_nd.detach(), s_nd.detach())
-            if T_r is not None:
+            if inf.ransac_correspondences == "coarse":
+                T_r = self._coarse_ransac(corr, scores.detach(), t_nd.detach(), s_nd.detach())
+            else:
+                T_r = self._keypoint_ransac(virtual.detach(), anchors.detach(), inlier_w.detach())
+            if T_r is not None and inf.ransac_mode == "filter":
                 with torch.no_grad():
-                    keep = (anchors - _apply(T_r, virtual)).norm(dim=1) < inf.ransac_filter
+                    keep = (anchors - _apply(T_r, virtual)).norm(dim=1) < inf.ransac_filter * cfg.backbone.voxel_size
                 inlier_w = inlier_w * keep.to(inlier_w.dtype)
         svd = dict(eps=fi.svd_eps, orthogonalize=fi.orthogonalize and not self.training)
-        T0 = _weighted_svd(virtual, anchors, inlier_w, **svd) if len(kidx) >= 3 else None
-        if T0 is None:
-            converged, T0 = False, eye
-        elif not self.training and inf.pose == "hypotheses":
-            chosen = self._verified_hypothesis(virtual.detach(), anchors.detach(), inlier_w.detach(),
-                                               s_de.detach(), t_de.detach())
-            T0 = T0 if chosen is None else chosen.to(dtype)
+        if T_r is not None and inf.ransac_mode == "pose":
+            T0 = T_r.to(dtype)
+        else:
+            T0 = _weighted_svd(virtual, anchors, inlier_w, **svd) if len(kidx) >= 3 else None
+            if T0 is None:
+                converged, T0 = False, eye
+            elif not self.training and inf.pose == "hypotheses":
+                chosen = self._verified_hypothesis(virtual.detach(), anchors.detach(), inlier_w.detach(),
+                                                   s_de.detach(), t_de.detach())
+                T0 = T0 if chosen is None else chosen.to(dtype)
 
         # fine registration
         with torch.no_grad():
@@ -471,11 +478,35 @@ class MTPCR(nn.Module):
 
     @torch.no_grad()
     def _coarse_ransac(self, corr: Tensor, scores: Tensor, t_nd: Tensor, s_nd: Tensor) -> Tensor | None:
-        """RANSAC (4-point samples, edge-length and distance checks) over the best-scored coarse node pairs.
+        """RANSAC over the best-scored coarse node pairs (``ransac_correspondences="coarse"``, the authors').
 
-        The authors' inference option: the ``ransac_top_k`` coarse correspondences (C, 2) of highest score,
-        inlier distance ``ransac_threshold``, ``ransac_iterations`` hypotheses (pcreg's seeded RANSAC, seed 0).
-        Returns the (4, 4) pose, or None when fewer than 3 pairs or no hypothesis converges.
+        The ``ransac_top_k`` coarse correspondences (C, 2) ``[target node, source node]`` of highest score in
+        ``scores`` (N, M), source nodes ``s_nd`` (M, 3) to target nodes ``t_nd`` (N, 3); see
+        :meth:`_ransac_pose`. Returns the (4, 4) pose, or None.
+        """
+        if corr.shape[0] < 3:
+            return None
+        return self._ransac_pose(s_nd[corr[:, 1]], t_nd[corr[:, 0]], scores[corr[:, 0], corr[:, 1]])
+
+    @torch.no_grad()
+    def _keypoint_ransac(self, virtual: Tensor, anchors: Tensor, weights: Tensor) -> Tensor | None:
+        """RANSAC over the keypoint correspondences (``ransac_correspondences="keypoints"``).
+
+        Virtual points (K, 3) to their anchors (K, 3); those of positive inlier weight (K,) take part, the
+        ``ransac_top_k`` of highest weight (see :meth:`_ransac_pose`). Returns the (4, 4) pose, or None.
+        """
+        positive = weights > 0
+        return self._ransac_pose(virtual[positive], anchors[positive], weights[positive])
+
+    @torch.no_grad()
+    def _ransac_pose(self, source: Tensor, target: Tensor, scores: Tensor) -> Tensor | None:
+        """RANSAC (4-point samples, edge-length and distance checks) over the best-scored pairs (C, 3) -> (C, 3).
+
+        The ``ransac_top_k`` pairs of highest ``scores`` (C,) (ties to the first), inlier distance
+        ``ransac_threshold``, ``ransac_iterations`` hypotheses (pcreg's seeded :func:`~pcreg.solvers.ransac`,
+        seed 0, so the same inputs give the same pose). With ``ransac_mode="pose"`` the best hypothesis is
+        refitted on its inliers (it is the initial pose); with ``"filter"`` it is used as drawn (it only filters).
+        Returns the (4, 4) pose in ``source``'s dtype, or None when fewer than 3 pairs or no hypothesis converges.
         """
         import warnings
 
@@ -483,19 +514,19 @@ class MTPCR(nn.Module):
         from ..solvers import ransac
 
         inf = self.config.inference
-        if corr.shape[0] < 3:
+        if source.shape[0] < 3:
             return None
-        order = torch.argsort(scores[corr[:, 0], corr[:, 1]], descending=True, stable=True)[: inf.ransac_top_k]
-        pairs = corr[order]
-        src = s_nd[pairs[:, 1]].double().cpu().numpy()
-        tgt = t_nd[pairs[:, 0]].double().cpu().numpy()
+        order = torch.argsort(scores, descending=True, stable=True)[: inf.ransac_top_k]
+        src = source[order].double().cpu().numpy()
+        tgt = target[order].double().cpu().numpy()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            result = ransac(src, tgt, distance_threshold=inf.ransac_threshold, max_iterations=inf.ransac_iterations,
-                            sample_size=min(4, len(src)), random_state=0, refine=False)
+            result = ransac(src, tgt, distance_threshold=inf.ransac_threshold * self.config.backbone.voxel_size,
+                            max_iterations=inf.ransac_iterations,
+                            sample_size=min(4, len(src)), random_state=0, refine=inf.ransac_mode == "pose")
         if not result.converged:
             return None
-        return torch.as_tensor(result.transformation, dtype=t_nd.dtype, device=t_nd.device)
+        return torch.as_tensor(result.transformation, dtype=source.dtype, device=source.device)
 
     def _overlap(self, feats: Tensor, compat: Tensor) -> Tensor:
         x = torch.cat([feats, compat.to(feats.dtype)], dim=1)

@@ -422,7 +422,7 @@ class MTPCRRegistrator(BaseRegistrator):
 
         import torch
 
-        model = self.model_
+        model = self._current_model()
         s = self._scale
         src = source if init is None else source @ init[:3, :3].T + init[:3, 3]
         t0 = time.perf_counter()
@@ -452,6 +452,21 @@ class MTPCRRegistrator(BaseRegistrator):
             warnings.warn("MT-PCR found too few or degenerate correspondences; the pose is unreliable",
                           ConvergenceWarning, stacklevel=3)
         return RegistrationResult(T, fitness=fitness, inlier_rmse=rmse, converged=out.converged, info=info)
+
+    def _current_model(self):
+        """``model_`` with the inference options of ``config`` (changing them needs no refit).
+
+        Raises:
+            ValueError: ``config`` changed in a section that the fitted weights depend on.
+        """
+        model = self.model_
+        cfg = self._model_config()
+        if cfg != model.config:
+            if cfg.training_fields() != model.config.training_fields():
+                raise ValueError("config changed since this MTPCRRegistrator was fitted, outside its inference "
+                                 "section; fit again (or load the weights with fit()) to use the new network")
+            model.config = cfg
+        return model
 
     # -- persistence -----------------------------------------------------------------------------------------
 

@@ -281,3 +281,154 @@ def test_training_fields_leave_out_inference_only_fields():
     assert set(cfg.to_dict()) - set(fields) == set(MTPCRConfig.INFERENCE_SECTIONS)
     assert cfg.replace(inference__pose="svd").training_fields() == fields
     assert cfg.replace(fine__k=4).training_fields() != fields
+
+
+# -- RANSAC at inference: over the coarse or the keypoint correspondences, filtering or giving the pose ------
+
+RANSAC_OPTIONS = [(c, m) for c in ("coarse", "keypoints") for m in ("filter", "pose")]
+# an untrained network's correspondences are rough: a threshold the toy pair's RANSAC finds a pose with
+RANSAC_TOY = dict(inference__pose="ransac", inference__ransac_threshold=5.0, inference__ransac_filter=5.0,
+                  inference__ransac_iterations=2000)
+
+
+@pytest.fixture(scope="module")
+def ransac_model():
+    src, tgt, _ = _toy_pair(seed=2, n=1500)
+    torch.manual_seed(0)
+    model = MTPCR(MTPCRConfig.preset("cpu-small", **{**SMALL, "backbone__max_points": 1000}, **RANSAC_TOY))
+    return model, model.preprocess(src, tgt)
+
+
+def _ransac_pose_of(model, out):
+    """The RANSAC pose the forward pass saw (from its unfiltered inlier weights)."""
+    if model.config.inference.ransac_correspondences == "coarse":
+        return model._coarse_ransac(out.coarse_correspondences, out.coarse_scores, out.target_nodes, out.source_nodes)
+    return model._keypoint_ransac(out.virtual_points, out.anchor_points, torch.sigmoid(out.inlier_logits))
+
+
+@pytest.mark.parametrize("correspondences, mode", RANSAC_OPTIONS)
+def test_ransac_options_run_in_eval_mode_and_are_deterministic(ransac_model, correspondences, mode):
+    """"filter": weight 0 beyond ransac_filter under RANSAC's pose, then the SVD; "pose": RANSAC's pose itself."""
+    from pcreg.models.mtpcr import _apply, _weighted_svd
+
+    model, inputs = ransac_model
+    model.config = model.config.replace(inference__ransac_correspondences=correspondences,
+                                        inference__ransac_mode=mode)
+    model.eval()
+    with torch.no_grad():
+        a, b = model(inputs), model(inputs)
+        T_r = _ransac_pose_of(model, a)
+    for name in ("transform", "initial_transform", "inlier_weights"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert a.converged and torch.isfinite(a.transform).all()
+    assert T_r is not None  # the option took effect: RANSAC found a pose on this pair
+    predicted = torch.sigmoid(a.inlier_logits)
+    if mode == "pose":
+        assert torch.equal(a.initial_transform, T_r.to(a.initial_transform.dtype))
+        assert torch.equal(a.inlier_weights, predicted)  # the weights stay as predicted
+    else:
+        far = (a.anchor_points - _apply(T_r, a.virtual_points)).norm(dim=1) >= (
+            model.config.inference.ransac_filter * model.config.backbone.voxel_size)
+        assert bool(far.any()) and not bool(far.all())
+        assert torch.equal(a.inlier_weights == 0, far)
+        assert torch.equal(a.inlier_weights[~far], predicted[~far])
+        svd = _weighted_svd(a.virtual_points, a.anchor_points, a.inlier_weights)
+        assert torch.allclose(a.initial_transform, svd)
+
+
+def test_ransac_options_never_change_a_training_step(ransac_model):
+    """Train mode: every RANSAC option gives the single SVD's outputs (and, for one, its gradients)."""
+    model, inputs = ransac_model
+    model.train()
+
+    def step(changes, backward):
+        model.config = model.config.replace(**{**RANSAC_TOY, **changes})
+        model.zero_grad()
+        with torch.set_grad_enabled(backward):
+            out = model(inputs)
+        if not backward:
+            return out, None
+        (out.transform.sum() + out.inlier_logits.sum()).backward()
+        return out, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+    try:
+        ref, ref_grads = step(dict(inference__pose="svd"), True)
+        for c, m in RANSAC_OPTIONS:
+            out, grads = step(dict(inference__ransac_correspondences=c, inference__ransac_mode=m),
+                              (c, m) == ("keypoints", "pose"))
+            for name in ("transform", "initial_transform", "inlier_weights"):
+                assert torch.equal(getattr(out, name), getattr(ref, name)), (c, m, name)
+            if grads is not None:
+                assert ref_grads and grads.keys() == ref_grads.keys()
+                # the CPU backward itself differs in the last bits from run to run (about 1e-6 here, same config)
+                assert all(torch.allclose(grads[n], ref_grads[n], rtol=1e-4, atol=1e-5) for n in grads)
+    finally:
+        model.eval()
+    cfg = model.config
+    assert cfg.replace(inference__ransac_mode="filter").training_fields() == cfg.training_fields()
+
+
+def _clean_correspondences(n=200, outliers=0.5, seed=0):
+    rng = np.random.default_rng(seed)
+    virtual = rng.uniform(-10.0, 10.0, (n, 3))
+    T = random_transform(max_angle=60.0, max_translation=5.0, rng=seed)
+    anchors = apply_transform(virtual, T)
+    bad = rng.permutation(n)[: int(outliers * n)]
+    anchors[bad] = rng.uniform(-15.0, 15.0, (len(bad), 3))
+    weights = rng.uniform(0.05, 1.0, n)
+    return torch.from_numpy(virtual).float(), torch.from_numpy(anchors).float(), torch.from_numpy(weights).float(), \
+        T, np.setdiff1d(np.arange(n), bad)
+
+
+@pytest.mark.parametrize("mode", ["filter", "pose"])
+def test_keypoint_ransac_recovers_a_known_pose_on_clean_correspondences(mode):
+    virtual, anchors, weights, T, _ = _clean_correspondences()
+    model = MTPCR(MTPCRConfig.preset("cpu-small", **SMALL, inference__pose="ransac",
+                                     inference__ransac_correspondences="keypoints", inference__ransac_mode=mode,
+                                     inference__ransac_threshold=0.05 / 0.3))
+    T_r = model._keypoint_ransac(virtual, anchors, weights)
+    assert T_r is not None and T_r.dtype == virtual.dtype
+    assert np.allclose(T_r.double().numpy(), T, atol=1e-4)
+    assert torch.equal(T_r, model._keypoint_ransac(virtual, anchors, weights))  # seeded: the same pose again
+
+
+def test_keypoint_ransac_samples_the_correspondences_of_highest_weight():
+    """ransac_top_k by inlier weight: 90 % outliers are harmless when the inliers weigh most, and weight 0 is out."""
+    virtual, anchors, _, T, good = _clean_correspondences(n=400, outliers=0.9, seed=1)
+    weights = torch.full((400,), 0.1)
+    weights[good] = 0.9
+    model = MTPCR(MTPCRConfig.preset("cpu-small", **SMALL, inference__pose="ransac",
+                                     inference__ransac_correspondences="keypoints", inference__ransac_mode="pose",
+                                     inference__ransac_threshold=0.05 / 0.3, inference__ransac_top_k=len(good),
+                                     inference__ransac_iterations=50))
+    T_r = model._keypoint_ransac(virtual, anchors, weights)
+    assert T_r is not None and np.allclose(T_r.double().numpy(), T, atol=1e-4)
+    only_good = torch.zeros(400)
+    only_good[good] = 0.5
+    model.config = model.config.replace(inference__ransac_top_k=250)  # more than the positive weights
+    T_r = model._keypoint_ransac(virtual, anchors, only_good)
+    assert T_r is not None and np.allclose(T_r.double().numpy(), T, atol=1e-4)
+    assert model._keypoint_ransac(virtual[:2], anchors[:2], weights[:2]) is None  # too few pairs: no pose
+
+
+@pytest.mark.parametrize("changes, match", [
+    (dict(inference__ransac_correspondences="nodes"), "InferenceConfig.ransac_correspondences.*'coarse', 'keypoints'"),
+    (dict(inference__ransac_correspondences=None), "ransac_correspondences"),
+    (dict(inference__ransac_mode="refine"), "InferenceConfig.ransac_mode.*'filter', 'pose'"),
+    (dict(inference__ransac_mode=True), "ransac_mode"),
+])
+def test_bad_ransac_options_are_named_errors(changes, match):
+    from pcreg.models.config import InferenceConfig
+
+    with pytest.raises(ValueError, match=match):
+        MTPCRConfig.preset("cpu-small", **changes)
+    with pytest.raises(ValueError, match=match):
+        InferenceConfig(**{k.split("__")[1]: v for k, v in changes.items()})
+
+
+def test_ransac_defaults_are_the_authors():
+    for name in ("3dmatch", "cast-3dmatch", "cpu-small"):
+        inf = MTPCRConfig.preset(name).inference
+        assert (inf.ransac_correspondences, inf.ransac_mode) == ("coarse", "filter")
+    cfg = MTPCRConfig.preset("cpu-small", inference__ransac_correspondences="keypoints", inference__ransac_mode="pose")
+    assert MTPCRConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg

@@ -343,3 +343,19 @@ def test_from_upstream_registers_a_pair_with_a_checkpoint_written_by_the_authors
         MTPCRRegistrator.from_upstream(tmp_path / "missing.pth.tar")
     with pytest.raises(ValueError, match="not upstream-exact"):
         MTPCRRegistrator.from_upstream(data / "upstream_fixture.pth", "cpu-small")
+
+
+def test_inference_options_apply_to_a_fitted_registrator_without_a_refit(fitted, pairs):
+    p = pairs[0]
+    fitted.set_params(config__inference__pose="svd")
+    try:
+        assert fitted.register(p.source, p.target).transformation.shape == (4, 4)
+        assert fitted.model_.config.inference.pose == "svd"
+        fitted.set_params(config__fine__k=3)
+        with pytest.raises(ValueError, match="outside its inference section"):
+            fitted.predict(p.source, p.target)
+    finally:
+        fitted.set_params(config=TOY_CONFIG)
+    assert fitted.model_.config.inference.pose == "svd"  # until the next call syncs it
+    fitted.predict(p.source, p.target)
+    assert fitted.model_.config.inference.pose == "hypotheses"

@@ -1,0 +1,213 @@
+"""How MT-PCR's initial pose is chosen at inference: single SVD, pose hypotheses, RANSAC, each with and without ICP.
+
+The shipped weights (``MTPCRRegistrator.from_pretrained("cpu-small")``), the same network and the same
+pairs; only :class:`pcreg.models.config.InferenceConfig` changes (a training step never uses it):
+
+- **SVD**: ``pose="svd"``, one weighted SVD over the keypoint correspondences (CAST, as trained);
+- **hypotheses**: ``pose="hypotheses"`` (the shipped default), the candidate of ``local_hypotheses`` under
+  which most dense points overlap;
+- **RANSAC coarse, filter**: ``pose="ransac"``, ``ransac_correspondences="coarse"``, ``ransac_mode="filter"``
+  (the authors' 3DMatch option): RANSAC over the best coarse node pairs, its pose zeroes the keypoint weights
+  farther than ``ransac_filter``, then the weighted SVD;
+- **RANSAC keypoints, filter**: the same over the keypoint correspondences (virtual point to anchor, the
+  ``ransac_top_k`` of highest inlier weight);
+- **RANSAC coarse / keypoints, pose**: ``ransac_mode="pose"``: RANSAC's pose, refitted on its inliers, is
+  the initial pose itself.
+
+Each is run alone and followed by pcreg's point-to-plane ICP, as ``bench_accuracy.py`` builds "MT-PCR + ICP"
+(a ``RegistrationPipeline`` of the registrator and ``ICPRegistrator``, ICP at the classical voxel). The
+pipeline runs once per pair and method: the "alone" row is its MT-PCR step (pose and time), the "+ ICP" row
+its result and total time.
+
+RANSAC settings: ``ransac_iterations`` 50000 and ``ransac_top_k`` 250 (the authors'); ``ransac_threshold``
+and ``ransac_filter`` (in backbone voxels) set to ``--ransac-threshold`` and ``--ransac-filter`` model voxels
+(2 and 4 by default: the authors' 3DMatch 0.05 m and 0.1 m are 2 and 4 of its 2.5 cm voxels; the shipped
+network works at 0.3 m, so 0.6 m and 1.2 m). The ratios were checked on the validation pairs of
+``scripts/validate_shipped_model.py`` (hippo2, synthetic seeds 11-12), not on these test pairs. At the
+``InferenceConfig`` defaults (0.05 m / 0.1 m, 3DMatch metres: a sixth and a third of this network's voxel),
+RANSAC found no pose on any of 16 validation pairs, coarse or keypoints, so every pose fell back to the SVD;
+at 2 voxels it found one on 12 of the 16. Where RANSAC finds none, the weighted SVD is the initial pose.
+
+Data: the held-out test pairs of ``bench_accuracy.py`` (built by its ``make_pairs``: real-scan pairs of
+armadillo and building and synthetic scenes, per overlap band, rotations up to ``--max-rotation`` degrees),
+``--per-group`` pairs per (data set, band). Success: RRE < 15 degrees and RTE < 12 classical voxels (the
+rule of ``bench_accuracy.py``). Times: median wall time of ``register`` on one thread (torch and numba), after
+one warm-up call of every method; pair generation excluded; methods in alternating order from pair to pair.
+
+Run: ``.venv/bin/python benchmarks/bench_inference.py`` (``--quick``: 2 pairs per group, 30-90 % only,
+a smoke run, no report; ``--bands 30-90``: that band only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import sys
+import time
+import warnings
+from pathlib import Path
+
+os.environ.setdefault("NUMBA_THREADING_LAYER", "omp")
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, markdown_table, set_threads, write_report  # noqa: E402
+from bench_accuracy import (BANDS, RRE_MAX, RTE_MAX_VOXELS, _configure, is_registered,  # noqa: E402
+                            make_pairs, pose_errors)
+from bench_classical import _quiet_open3d  # noqa: E402
+
+WEIGHTS = "cpu-small"
+ICP_VOXEL = 0.1  # replaced per pair by the classical voxel, as in bench_accuracy
+
+# name -> (label, InferenceConfig changes)
+POSES = {
+    "svd": ("single SVD (CAST)", dict(pose="svd")),
+    "hypotheses": ("pose hypotheses (shipped default)", dict(pose="hypotheses")),
+    "ransac-coarse": ("RANSAC coarse, filter + SVD (authors')",
+                      dict(pose="ransac", ransac_correspondences="coarse", ransac_mode="filter")),
+    "ransac-keypoints": ("RANSAC keypoints, filter + SVD",
+                         dict(pose="ransac", ransac_correspondences="keypoints", ransac_mode="filter")),
+    "ransac-coarse-pose": ("RANSAC coarse, as initial pose",
+                           dict(pose="ransac", ransac_correspondences="coarse", ransac_mode="pose")),
+    "ransac-keypoints-pose": ("RANSAC keypoints, as initial pose",
+                              dict(pose="ransac", ransac_correspondences="keypoints", ransac_mode="pose")),
+}
+BAND_KEYS = {"30-90": "30-90 %", "10-30": "10-30 %"}
+
+
+def training_data_text() -> str:
+    """The "Training data:" paragraph of the shipped weights' README, on one line."""
+    text = (ROOT / "pcreg" / "weights" / WEIGHTS / "README.md").read_text()
+    m = re.search(r"Training data:(.*?)(?=The resumable|\n\n)", text, flags=re.S)
+    if m is None:
+        raise RuntimeError(f"no 'Training data:' paragraph in the README of the {WEIGHTS!r} weights")
+    return " ".join(m.group(1).split())
+
+
+def make_methods(threshold_voxels: float, filter_voxels: float):
+    """{pose name: RegistrationPipeline([("mtpcr", shipped weights with that inference), ("icp", ICP)])}."""
+    from pcreg.registration import ICPRegistrator, MTPCRRegistrator, RegistrationPipeline
+
+    base = MTPCRRegistrator.from_pretrained(WEIGHTS, verbose=0)
+    model_voxel = base.config.voxel_size
+    ransac = dict(ransac_threshold=threshold_voxels, ransac_filter=filter_voxels)  # in model voxels
+    methods = {}
+    for name, (_, changes) in POSES.items():
+        config = base.config.replace(**{f"inference__{k}": v for k, v in {**ransac, **changes}.items()})
+        # config= (not config__inference__...) so that from_pretrained rebuilds the network with it
+        reg = MTPCRRegistrator.from_pretrained(WEIGHTS, verbose=0, config=config)
+        if reg.model_.config.inference != config.inference:
+            raise RuntimeError(f"{name}: the fitted network did not take the inference options {config.inference}")
+        methods[name] = RegistrationPipeline([("mtpcr", reg), ("icp", ICPRegistrator(voxel_size=ICP_VOXEL))])
+    return methods, ransac
+
+
+def run(groups, methods):
+    """One row per (pair, pose, with/without ICP): RRE, RTE (classical voxels), time, success."""
+    first = next(iter(groups.values()))[0]
+    for pipe in methods.values():  # warm-up: numba compilation of every path
+        _configure("mtpcr-icp", pipe, first[1], first[2])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            pipe.register(first[0].source, first[0].target)
+    rows = []
+    names = tuple(methods)
+    for (dataset, band), items in groups.items():
+        for i, (pair, voxel, data_voxel) in enumerate(items):
+            for name in (names if i % 2 == 0 else names[::-1]):
+                pipe = methods[name]
+                _configure("mtpcr-icp", pipe, voxel, data_voxel)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    t0 = time.perf_counter()
+                    res = pipe.register(pair.source, pair.target)
+                    total = time.perf_counter() - t0
+                alone = res.info["steps"]["mtpcr"]
+                for icp, T, dt in ((False, alone.transformation, res.info["timings"]["mtpcr"]),
+                                   (True, res.transformation, total)):
+                    rre, rte = pose_errors(T, pair, voxel)
+                    rows.append({"dataset": dataset, "band": band, "pose": name, "icp": icp, "pair": pair.name,
+                                 "rre": rre, "rte": rte, "time": dt, "ok": is_registered(rre, rte)})
+        print(f"{dataset}, {band}: {len(items)} pairs done", flush=True)
+    return rows
+
+
+def summarise(rows, pose, icp, band, dataset=None):
+    sel = [r for r in rows if r["pose"] == pose and r["icp"] == icp and r["band"] == band
+           and (dataset is None or r["dataset"] == dataset)]
+    if not sel:
+        return None
+    return {"n": len(sel), "ok": int(sum(r["ok"] for r in sel)), "recall": float(np.mean([r["ok"] for r in sel])),
+            "rre": float(np.median([r["rre"] for r in sel])), "rte": float(np.median([r["rte"] for r in sel])),
+            "time": float(np.median([r["time"] for r in sel]))}
+
+
+def report(groups, rows, *, command: str, max_rotation: float, ransac: dict, model_voxel: float,
+           write: bool = True) -> str:
+    import torch
+
+    bands = [b for b in BANDS if any(band == b for (_, band) in groups)]
+    datasets = sorted({d for (d, _) in groups})
+    table = []
+    for band in bands:
+        for icp in (False, True):
+            for pose, (label, _) in POSES.items():
+                s = summarise(rows, pose, icp, band)
+                parts = [summarise(rows, pose, icp, band, d) for d in datasets]
+                table.append([band, label + (" + ICP" if icp else ""), s["n"], f"{s['recall']:.1%}",
+                              *(f"{p['ok']}/{p['n']}" for p in parts), f"{s['rre']:.2f}",
+                              f"{s['rte']:.2f}", f"{1e3 * s['time']:.0f}"])
+    header = ["overlap", "initial pose", "pairs", "recall", *(f"{d}: successes" for d in datasets),
+              "median RRE (deg)", "median RTE (voxels)", "median time / pair (ms)"]
+    body = (
+        f"Shipped weights `{WEIGHTS}` (`MTPCRRegistrator.from_pretrained(\"{WEIGHTS}\")`), trained on: "
+        f"{training_data_text()} Only `InferenceConfig` changes between rows.\n\n"
+        f"Held-out test pairs of `bench_accuracy.py` (its `make_pairs`), rotations up to {max_rotation:g} degrees. "
+        f"RANSAC: 50000 iterations, top 250, `ransac_threshold` "
+        f"{ransac['ransac_threshold']:g} and `ransac_filter` {ransac['ransac_filter']:g} model voxels "
+        f"({ransac['ransac_threshold'] * model_voxel:g} and {ransac['ransac_filter'] * model_voxel:g} in network units "
+        f"at the voxel of {model_voxel:g}; the authors' 3DMatch values). Success: RRE < {RRE_MAX:g} deg and "
+        f"RTE < {RTE_MAX_VOXELS:g} classical voxels; RTE in classical voxels. \"Alone\" rows are the MT-PCR step "
+        f"of the \"+ ICP\" pipeline (pose and time). torch threads: {torch.get_num_threads()}.\n\n"
+        f"{markdown_table(header, table)}\n"
+    )
+    if write:
+        write_report("inference", "Initial pose at inference: SVD, hypotheses, RANSAC", command, body)
+    return body
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--per-group", type=int, default=24, help="pairs per (data set, overlap band); default 24")
+    ap.add_argument("--bands", nargs="+", choices=sorted(BAND_KEYS), default=["30-90", "10-30"])
+    ap.add_argument("--max-rotation", type=float, default=60.0)
+    ap.add_argument("--ransac-threshold", type=float, default=2.0, help="RANSAC inlier distance, model voxels")
+    ap.add_argument("--ransac-filter", type=float, default=4.0, help="keypoint filter distance, model voxels")
+    ap.add_argument("--threads", type=int, default=1, help="torch and numba threads (default 1)")
+    ap.add_argument("--quick", action="store_true", help="2 pairs per group, 30-90 %% only; no report written")
+    args = ap.parse_args(argv)
+    if args.per_group < 1 or args.threads < 1:
+        ap.error("--per-group and --threads must be >= 1")
+    set_threads(args.threads)
+    _quiet_open3d()
+    per_group = 2 if args.quick else args.per_group
+    bands = ("30-90 %",) if args.quick else tuple(BAND_KEYS[b] for b in args.bands)
+    groups = make_pairs(per_group, args.max_rotation, bands=bands)
+    methods, ransac = make_methods(args.ransac_threshold, args.ransac_filter)
+    model_voxel = methods["svd"].named_steps["mtpcr"].config.voxel_size
+    t0 = time.perf_counter()
+    rows = run(groups, methods)
+    print(f"{len(rows)} results in {(time.perf_counter() - t0) / 60:.1f} minutes", flush=True)
+    given = argv if argv is not None else sys.argv[1:]
+    command = "python benchmarks/bench_inference.py" + (" " + " ".join(given) if given else "")
+    body = report(groups, rows, command=command, max_rotation=args.max_rotation, ransac=ransac,
+                  model_voxel=model_voxel, write=not args.quick)
+    if args.quick:
+        print(body)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
