@@ -28,10 +28,10 @@ network works at 0.3 m, so 0.6 m and 1.2 m). The ratios were checked on the vali
 RANSAC found no pose on any of 16 validation pairs, coarse or keypoints, so every pose fell back to the SVD;
 at 2 voxels it found one on 12 of the 16. Where RANSAC finds none, the weighted SVD is the initial pose.
 
-Data: the held-out test pairs of ``bench_accuracy.py`` (built by its ``make_pairs``: real-scan pairs of
-armadillo and building and synthetic scenes, per overlap band, rotations up to ``--max-rotation`` degrees),
-``--per-group`` pairs per (data set, band). Success: RRE < 15 degrees and RTE < 12 classical voxels (the
-rule of ``bench_accuracy.py``). Times: median wall time of ``register`` on one thread (torch and numba), after
+Data: the held-out test pairs of ``bench_accuracy.py`` (built by its ``make_pairs``: real-scan pairs of the
+test split of ``benchmarks/real_scans.json``, at each scan's own voxel, and synthetic scenes, per overlap
+band, rotations up to ``--max-rotation`` degrees), ``--per-group`` pairs per (data set, band). Success:
+RRE < 15 degrees and RTE < 12 voxels (the rule of ``bench_accuracy.py``). Times: median wall time of ``register`` on one thread (torch and numba), after
 one warm-up call of every method; pair generation excluded; methods in alternating order from pair to pair.
 
 Run: ``.venv/bin/python benchmarks/bench_inference.py`` (``--quick``: 2 pairs per group, 30-90 % only,
