@@ -19,10 +19,11 @@ Contents:
 - :func:`linear_attention`, :class:`LinearAttention`, :class:`LinearTransformerLayer`: kernelized attention
   with the ``elu(x) + 1`` feature map, linear in the number of tokens.
 - :func:`spot_attention`, :class:`SpotGuidedCrossAttention`: CAST's cross-attention where each node attends
-  only to its own set of "spot" nodes in the other cloud.
+  only to its own set of "spot" nodes in the other cloud (fused numba kernels on CPU, a torch path elsewhere).
 - :class:`ConsistencyAwareSelfAttention`: CAST's self-attention where every node attends to a shared set of
   seed nodes of its own cloud.
-- :func:`select_seeds`, :func:`select_spots`: CAST's seed and spot selection (section 1.3 of the reference).
+- :func:`select_seeds`, :func:`select_spots`, :func:`spot_neighborhoods`: CAST's seed and spot selection
+  (CAST, Huang et al., NeurIPS 2024); the neighbourhoods depend on the geometry only and can be reused.
 
 Examples:
     >>> import torch
@@ -42,6 +43,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ._common import _check_tensor, _FeedForward, _np, _shape
+
 __all__ = [
     "masked_attention",
     "MultiHeadAttention",
@@ -60,6 +63,8 @@ __all__ = [
     "ConsistencyAwareSelfAttention",
     "select_seeds",
     "select_spots",
+    "spot_neighborhoods",
+    "SPOT_BACKENDS",
     "EMPTY_SEEDS",
 ]
 
@@ -70,21 +75,6 @@ EMPTY_SEEDS = ("zero", "bias")
 
 # ----------------------------------------------------------------------------------------------------------------
 # validation helpers
-
-
-def _shape(x: Any) -> str:
-    return str(tuple(x.shape)) if hasattr(x, "shape") else type(x).__name__
-
-
-def _check_tensor(x: Any, name: str, ndim: int, expected: str, *, last: int | None = None) -> Tensor:
-    if not isinstance(x, Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor of shape {expected}, got {type(x).__name__}")
-    if x.ndim != ndim:
-        raise ValueError(f"{name} must have shape {expected} ({ndim} dims), got shape {_shape(x)}")
-    if last is not None and x.shape[-1] != last:
-        hint = " (it looks transposed)" if ndim >= 2 and x.shape[-2] == last else ""
-        raise ValueError(f"{name} must have shape {expected} with last dim {last}, got {_shape(x)}{hint}")
-    return x
 
 
 def _check_bool_mask(mask: Any, name: str, shape: tuple[int, ...], expected: str) -> Tensor | None:
@@ -307,24 +297,6 @@ class MultiHeadAttention(nn.Module):
         return (out, w) if return_weights else out
 
 
-class _FeedForward(nn.Module):
-    """Post-norm FFN block: ``LayerNorm(x + Dropout(W2 relu(W1 x)))``, hidden width ``2 C`` by default."""
-
-    def __init__(self, d_model: int, hidden: int | None = None, dropout: float = 0.0, activation: str = "relu"):
-        super().__init__()
-        if activation not in ("relu", "gelu"):
-            raise ValueError(f"activation must be 'relu' or 'gelu', got {activation!r}")
-        hidden = 2 * d_model if hidden is None else hidden
-        self.expand = nn.Linear(d_model, hidden)
-        self.squeeze = nn.Linear(hidden, d_model)
-        self.act = nn.ReLU() if activation == "relu" else nn.GELU()
-        self.drop = nn.Dropout(dropout)
-        self.norm = nn.LayerNorm(d_model)
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.norm(x + self.drop(self.squeeze(self.act(self.expand(x)))))
-
-
 class _PostNormLayer(nn.Module):
     """Shared layout: ``x = LN(x + Dropout(attn)); x = LN(x + FFN(x))``."""
 
@@ -332,7 +304,7 @@ class _PostNormLayer(nn.Module):
         super().__init__()
         self.drop = nn.Dropout(dropout)
         self.norm = nn.LayerNorm(d_model)
-        self.ffn = _FeedForward(d_model, ffn_dim, dropout, activation)
+        self.ffn = _FeedForward(d_model, ffn_dim, dropout, activation=activation)
 
     def _finish(self, x: Tensor, message: Tensor) -> Tensor:
         return self.ffn(self.norm(x + self.drop(message)))
@@ -781,13 +753,90 @@ def _check_indices(indices: Any, name: str, shape_txt: str, ndim: int, b: int, m
     return idx, padding_mask
 
 
+SPOT_BACKENDS = ("auto", "torch", "numba")
+"""Accepted values of ``backend`` in :func:`spot_attention`."""
+
+
+def _spot_inputs(q: Tensor, k: Tensor, v: Tensor) -> tuple:
+    b, h, n, d = q.shape
+    m = k.shape[1]
+    return _np(q), _np(k).reshape(b, m, h, d), _np(v).reshape(b, m, h, -1)
+
+
+@torch.library.custom_op("pcreg::spot_attention_fwd", mutates_args=(), device_types="cpu")
+def _spot_fwd_op(q: Tensor, k: Tensor, v: Tensor, idx: Tensor, pad: Tensor, scale: float) -> tuple[Tensor, Tensor]:
+    """Numba forward; q (B, H, N, D), k (B, M, H * D), v (B, M, H * E), idx (B, N, S) int64, pad bool."""
+    from ._spot_kernels import spot_forward
+
+    b, h, n, _ = q.shape
+    out = q.new_empty(b, h, n, v.shape[2] // h)
+    w = q.new_empty(b, h, n, idx.shape[2])
+    spot_forward(*_spot_inputs(q, k, v), _np(idx), _np(pad), float(scale), out.numpy(), w.numpy())
+    return out, w
+
+
+@_spot_fwd_op.register_fake
+def _(q, k, v, idx, pad, scale):
+    b, h, n, _ = q.shape
+    return q.new_empty(b, h, n, v.shape[2] // h), q.new_empty(b, h, n, idx.shape[2])
+
+
+@torch.library.custom_op("pcreg::spot_attention_bwd", mutates_args=(), device_types="cpu")
+def _spot_bwd_op(q: Tensor, k: Tensor, v: Tensor, idx: Tensor, pad: Tensor, scale: float, w: Tensor,
+                 dout: Tensor, dw: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Numba backward: ``(dq, dk, dv)`` in the shapes of ``q``, ``k``, ``v``."""
+    from ._spot_kernels import spot_backward
+
+    b, h, n, d = q.shape
+    m = k.shape[1]
+    dq = torch.empty(b, h, n, d, dtype=torch.float64)
+    dk = torch.zeros(b, m, h, d, dtype=torch.float64)
+    dv = torch.zeros(b, m, h, v.shape[2] // h, dtype=torch.float64)
+    spot_backward(*_spot_inputs(q, k, v), _np(idx), _np(pad), float(scale), _np(w), _np(dout.to(q.dtype)),
+                  _np(dw.to(q.dtype)), dq.numpy(), dk.numpy(), dv.numpy())
+    return dq.to(q.dtype), dk.view(k.shape).to(k.dtype), dv.view(v.shape).to(v.dtype)
+
+
+@_spot_bwd_op.register_fake
+def _(q, k, v, idx, pad, scale, w, dout, dw):
+    return q.new_empty(q.shape), k.new_empty(k.shape), v.new_empty(v.shape)
+
+
+def _spot_setup_context(ctx, inputs, output):
+    q, k, v, idx, pad, scale = inputs
+    ctx.save_for_backward(q, k, v, idx, pad, output[1])
+    ctx.scale = scale
+
+
+def _spot_backward(ctx, dout, dw):
+    q, k, v, idx, pad, w = ctx.saved_tensors
+    dout = torch.zeros(q.shape[:3] + (v.shape[2] // q.shape[1],), dtype=q.dtype) if dout is None else dout
+    dw = torch.zeros_like(w) if dw is None else dw
+    dq, dk, dv = _spot_bwd_op(q, k, v, idx, pad, ctx.scale, w, dout, dw)
+    return dq, dk, dv, None, None, None
+
+
+_spot_fwd_op.register_autograd(_spot_backward, setup_context=_spot_setup_context)
+
+
 def spot_attention(q: Tensor, k: Tensor, v: Tensor, indices: Tensor, *, padding_mask: Tensor | None = None,
-                   scale: float | None = None, dropout_p: float = 0.0,
-                   training: bool = False) -> tuple[Tensor, Tensor]:
+                   scale: float | None = None, dropout_p: float = 0.0, training: bool = False,
+                   backend: str = "auto") -> tuple[Tensor, Tensor]:
     """Sparse attention: query ``i`` attends only to the keys ``indices[b, i, :]`` (CAST's spot attention).
 
     Memory is O(B N S C) instead of O(B N M). Duplicate indices count twice (CAST de-duplicates spots when it
     builds them; :func:`select_spots` does too).
+
+    Two implementations of the same function (``backend``):
+
+    - ``"torch"``: gathers the keys and values of every query, then two einsums (any device, any order of
+      derivatives, attention dropout);
+    - ``"numba"``: fused CPU kernels (custom ops ``pcreg::spot_attention_fwd`` / ``_bwd``, a hand-written
+      backward; first derivatives only, no dropout) that never build the gathered tensors; faster at the
+      cpu-small network's training sizes (``benchmarks/bench_training.py``, kernels table). Results agree
+      with ``"torch"`` to float rounding;
+    - ``"auto"`` (default): ``"numba"`` for float32/float64 CPU tensors when dropout is inactive, else
+      ``"torch"``.
 
     Args:
         q: Queries, heads split.
@@ -798,6 +847,7 @@ def spot_attention(q: Tensor, k: Tensor, v: Tensor, indices: Tensor, *, padding_
         scale: Logit scale, default ``1 / sqrt(D)``.
         dropout_p: Dropout on the attention weights (only when ``training``).
         training: Whether dropout is active.
+        backend: ``"auto"``, ``"torch"`` or ``"numba"``.
 
     Returns:
         ``(output, weights)``; a query whose slots are all padded gets zeros (CAST instead adds -1e6 to padded
@@ -814,7 +864,12 @@ def spot_attention(q: Tensor, k: Tensor, v: Tensor, indices: Tensor, *, padding_
         >>> out, w = spot_attention(q, k, v, idx)
         >>> out.shape, w.shape
         (torch.Size([1, 2, 3, 4]), torch.Size([1, 2, 3, 2]))
+        >>> ref, _ = spot_attention(q, k, v, idx, backend="torch")
+        >>> bool(torch.allclose(out, ref, atol=1e-6))
+        True
     """
+    if backend not in SPOT_BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(map(repr, SPOT_BACKENDS))}; got {backend!r}")
     _check_tensor(q, "q", 4, "(B, H, N, D)")
     b, h, n, d = q.shape
     _check_tensor(k, "k", 3, f"(B, M, {h * d})", last=h * d)
@@ -825,14 +880,23 @@ def spot_attention(q: Tensor, k: Tensor, v: Tensor, indices: Tensor, *, padding_
     idx, padding_mask = _check_indices(indices, "indices", "(B, N, S)", 3, b, m, padding_mask, "padding_mask")
     if idx.shape[1] != n:
         raise ValueError(f"indices must have shape (B, N, S) with N = {n}, got {_shape(indices)}")
+    scale = 1.0 / math.sqrt(d) if scale is None else scale
+    dropout = dropout_p > 0 and training
+    kernel_ok = (all(t.device.type == "cpu" for t in (q, k, v)) and q.dtype in (torch.float32, torch.float64)
+                 and k.dtype == q.dtype and v.dtype == q.dtype)
+    if backend == "numba" and (not kernel_ok or dropout):
+        raise ValueError("backend='numba' needs float32/float64 CPU tensors of one dtype and no active dropout; "
+                         "use backend='torch' (or 'auto')")
+    if backend == "numba" or (backend == "auto" and kernel_ok and not dropout):
+        pad = torch.zeros(idx.shape, dtype=torch.bool) if padding_mask is None else padding_mask
+        return _spot_fwd_op(q, k, v, idx, pad, float(scale))
     s = idx.shape[2]
     kg = gather_tokens(k, idx).view(b, n, s, h, d)
     vg = gather_tokens(v, idx).view(b, n, s, h, -1)
-    scale = 1.0 / math.sqrt(d) if scale is None else scale
     logits = torch.einsum("bhnd,bnshd->bhns", q, kg) * scale
     blocked = None if padding_mask is None else padding_mask[:, None]
     w = _safe_softmax(logits, blocked)
-    attn = F.dropout(w, p=dropout_p, training=training) if dropout_p > 0 else w
+    attn = F.dropout(w, p=dropout_p, training=training) if dropout else w
     return torch.einsum("bhns,bnshe->bhne", attn, vg), w
 
 
@@ -1008,8 +1072,56 @@ def select_seeds(confidence: Tensor, compatibility: Tensor, num_seeds: int = 48,
 
 
 @torch.no_grad()
+def spot_neighborhoods(dist: Tensor, *, k: int = 12, spot_k: int = 12) -> tuple[Tensor, Tensor]:
+    """The two neighbourhoods of a cloud that :func:`select_spots` uses, from its pairwise distances.
+
+    They depend on the geometry only, so a network that selects spots in several blocks computes them once.
+
+    Args:
+        dist: Pairwise distances of the cloud's nodes (squared or not: only their order matters).
+        k: Candidate neighbours of a node when the cloud is the ref side (self excluded).
+        spot_k: Nodes per spot when the cloud is the src side (the node itself included).
+
+    Returns:
+        ``(ref_neighbors, src_neighbors)``: indices of the ``min(k, N - 1)`` nearest other nodes and of the
+        ``min(spot_k, N)`` nearest nodes, nearest first.
+
+    Shape:
+        - dist: (B, N, N) -> (B, N, min(k, N - 1)), (B, N, min(spot_k, N))
+
+    Examples:
+        >>> import torch
+        >>> pts = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [3, 0, 0]]])
+        >>> ref, src = spot_neighborhoods(torch.cdist(pts, pts), k=1, spot_k=2)
+        >>> ref.tolist(), src.tolist()
+        ([[[1], [0], [1]]], [[[0, 1], [1, 0], [2, 1]]])
+    """
+    _check_tensor(dist, "dist", 3, "(B, N, N)")
+    b, n, n2 = dist.shape
+    if n2 != n:
+        raise ValueError(f"dist must have shape (B, N, N), got {_shape(dist)}")
+    for name, val in (("k", k), ("spot_k", spot_k)):
+        if not isinstance(val, int) or val < 1:
+            raise ValueError(f"{name} must be a positive int, got {val!r}")
+    return _ref_neighbors(dist, k), _src_neighbors(dist, spot_k)
+
+
+def _ref_neighbors(dist: Tensor, k: int) -> Tensor:
+    """Indices (B, N, min(k, N - 1)) of each node's nearest other nodes (self excluded), nearest first."""
+    d = dist.clone()
+    d.diagonal(dim1=1, dim2=2).fill_(float("inf"))
+    return d.topk(min(k, dist.shape[1] - 1), dim=2, largest=False).indices
+
+
+def _src_neighbors(dist: Tensor, spot_k: int) -> Tensor:
+    """Indices (B, N, min(spot_k, N)) of each node's nearest nodes (itself included), nearest first."""
+    return dist.topk(min(spot_k, dist.shape[1]), dim=2, largest=False).indices
+
+
+@torch.no_grad()
 def select_spots(confidence: Tensor, matches: Tensor, dist_ref: Tensor, dist_src: Tensor, *, k: int = 12,
-                 spots: int = 4, spot_k: int = 12) -> tuple[Tensor, Tensor]:
+                 spots: int = 4, spot_k: int = 12,
+                 neighbors: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:
     """CAST's spot selection for :class:`SpotGuidedCrossAttention` (ref -> src; swap arguments for src -> ref).
 
     For ref node ``i``: among its ``k`` nearest ref neighbours (self excluded) keep the ``spots`` most confident
@@ -1025,12 +1137,17 @@ def select_spots(confidence: Tensor, matches: Tensor, dist_ref: Tensor, dist_src
         k: Candidate neighbours (12).
         spots: Neighbours kept by confidence (4).
         spot_k: Src neighbours per match (12).
+        neighbors: ``(ref_neighbors, src_neighbors)``, the ref cloud's first and the src cloud's second
+            output of :func:`spot_neighborhoods` with the same ``k`` and ``spot_k``, to reuse them across
+            calls; None computes them from the distances.
 
     Returns:
-        ``(spot_indices, spot_padding_mask)`` with ``S = min((spots + 1) * spot_k, M)`` slots.
+        ``(spot_indices, spot_padding_mask)`` with ``S = min((spots + 1) * spot_k, M)`` slots: a node's spots
+        in increasing index order, then padded slots.
 
     Shape:
         - confidence, matches: (B, N); dist_ref: (B, N, N); dist_src: (B, M, M)
+        - neighbors: (B, N, min(k, N - 1)) and (B, M, min(spot_k, M))
         - spot_indices, spot_padding_mask: (B, N, S)
 
     Examples:
@@ -1057,19 +1174,31 @@ def select_spots(confidence: Tensor, matches: Tensor, dist_ref: Tensor, dist_src
         if not isinstance(val, int) or val < (0 if name == "spots" else 1):
             raise ValueError(f"{name} must be a positive int, got {val!r}")
     kk = min(k, n - 1)
-    d = dist_ref.clone()
-    d.diagonal(dim1=1, dim2=2).fill_(float("inf"))
-    nbr = d.topk(kk, dim=2, largest=False).indices  # (B, N, kk)
+    if neighbors is None:
+        nbr, src_nbr = _ref_neighbors(dist_ref, k), _src_neighbors(dist_src, spot_k)
+    else:
+        nbr, src_nbr = neighbors
+        want = ((b, n, kk), (b, m, min(spot_k, m)))
+        if not all(isinstance(t, Tensor) and tuple(t.shape) == w for t, w in zip((nbr, src_nbr), want)):
+            got = [_shape(t) for t in neighbors] if isinstance(neighbors, (tuple, list)) else type(neighbors)
+            raise ValueError(f"neighbors must be spot_neighborhoods' (ref, src) outputs of shapes {want} for "
+                             f"k={k}, spot_k={spot_k}, got {got}")
     conf_nbr = torch.gather(confidence[:, None, :].expand(b, n, n), 2, nbr)
     ns = min(spots, kk)
     best = torch.gather(nbr, 2, conf_nbr.topk(ns, dim=2).indices)  # (B, N, ns)
     self_idx = torch.arange(n, device=nbr.device).view(1, n, 1).expand(b, n, 1)
     anchors = torch.cat([self_idx, best], dim=2)  # (B, N, ns + 1)
     anchor_match = torch.gather(idx_m[:, None, :].expand(b, n, n), 2, anchors)
-    src_nbr = dist_src.topk(min(spot_k, m), dim=2, largest=False).indices  # (B, M, spot_k)
     cand = gather_tokens(src_nbr, anchor_match).reshape(b, n, -1)  # (B, N, (ns + 1) * spot_k)
+    s = min((spots + 1) * spot_k, m)
+    if cand.shape[2] == s:  # de-duplicate by sorting each row: a repeat of its left neighbour is padding
+        order = cand.sort(dim=2).values
+        repeat = torch.zeros_like(order, dtype=torch.bool)
+        repeat[..., 1:] = order[..., 1:] == order[..., :-1]
+        first = (repeat.long() * s + torch.arange(s, device=cand.device)).argsort(dim=2)  # distinct first
+        return torch.gather(order, 2, first), torch.gather(repeat, 2, first)
     hit = torch.zeros(b, n, m, device=cand.device, dtype=torch.float32)
     hit.scatter_(2, cand, 1.0)
-    s = min((spots + 1) * spot_k, m)
     top = hit.topk(s, dim=2)
-    return top.indices, top.values <= 0
+    order = top.indices.masked_fill(top.values <= 0, m).sort(dim=2).values  # spots by index, then padding
+    return order.clamp_max(m - 1), order >= m

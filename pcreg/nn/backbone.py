@@ -5,7 +5,7 @@ described by their ``lengths``. Neighbourhoods never cross clouds (:func:`build_
 per cloud) and the group norms compute their statistics per cloud, so a packed batch gives the same
 features as running each cloud alone.
 
-Layout (section 1.1 of the CAST reference): a KPConv block and a residual block at level 0; at each level
+Layout (CAST, Huang et al., NeurIPS 2024; `docs/guide/mtpcr.md`): a KPConv block and a residual block at level 0; at each level
 i >= 1 a strided residual block (level i - 1 radius, max-pooled shortcut) then two residual blocks, the
 channel count doubling per level; a decoder of nearest upsampling, concatenation and a unary block back
 to level 1.
@@ -43,6 +43,7 @@ from torch.nn import functional as F
 
 from ..config import ConfigSection
 from ..ops.neighbors import NEIGHBOR_ORDERS
+from ..validation import check_option
 from .kpconv import _COUNT_MODES, _DISPOSITIONS, _DISTANCE_MODES, _INIT_MODES, KPConv
 
 __all__ = [
@@ -84,12 +85,6 @@ UPSTREAM_OPTIONS: dict[str, Any] = {
 """
 
 
-def _check_choice(value: Any, name: str, options: Sequence[str]) -> str:
-    if not isinstance(value, str) or value not in options:
-        raise ValueError(f"{name} must be one of {tuple(options)}, got {value!r}")
-    return value
-
-
 def _check_flag(value: Any, name: str) -> bool:
     if not isinstance(value, (bool, np.bool_)):
         raise TypeError(f"{name} must be True or False, got {value!r}")
@@ -100,16 +95,27 @@ def _check_flag(value: Any, name: str) -> bool:
 # functional pieces
 
 
-def _cloud_ids(lengths: Tensor | None, n: int, device: torch.device) -> tuple[Tensor, int]:
+_NATIVE_NORM_CLOUDS = 8
+"""Up to this many clouds, :class:`PackedGroupNorm` runs torch's group norm once per cloud."""
+
+
+def _cloud_sizes(lengths: Tensor | None, n: int) -> list[int]:
+    """The validated cloud sizes of a packed batch (one cloud of ``n`` rows when ``lengths`` is None)."""
     if lengths is None:
-        return torch.zeros(n, dtype=torch.long, device=device), 1
-    lengths = torch.as_tensor(lengths, device=device).long()
-    if lengths.ndim != 1 or int(lengths.sum()) != n or bool((lengths < 0).any()):
+        return [n]
+    sizes = [int(v) for v in torch.as_tensor(lengths).reshape(-1).tolist()]
+    if torch.as_tensor(lengths).ndim != 1 or sum(sizes) != n or min(sizes, default=0) < 0:
         raise ValueError(
             f"lengths must be a 1-D array of non-negative cloud sizes summing to the number of rows {n}, got "
-            f"{lengths.tolist()}"
+            f"{torch.as_tensor(lengths).tolist()}"
         )
-    return torch.repeat_interleave(torch.arange(lengths.shape[0], device=device), lengths), lengths.shape[0]
+    return sizes
+
+
+def _cloud_ids(lengths: Tensor | None, n: int, device: torch.device) -> tuple[Tensor, int]:
+    sizes = _cloud_sizes(lengths, n)
+    counts = torch.tensor(sizes, dtype=torch.long, device=device)
+    return torch.repeat_interleave(torch.arange(len(sizes), device=device), counts), len(sizes)
 
 
 def max_pool(features: Tensor, neighbors: Tensor, padding: str = "ignore") -> Tensor:
@@ -138,7 +144,7 @@ def max_pool(features: Tensor, neighbors: Tensor, padding: str = "ignore") -> Te
         >>> max_pool(f, nb).flatten(), max_pool(f, nb, padding="zero").flatten()
         (tensor([ 1., -2.,  0.]), tensor([1., 0., 0.]))
     """
-    if _check_choice(padding, "padding", POOL_PADDINGS) == "zero":
+    if check_option(padding, "padding", POOL_PADDINGS) == "zero":
         padded = torch.cat([features, features.new_zeros((1, features.shape[1]))], dim=0)
         return padded[neighbors].max(dim=1).values
     padded = torch.cat([features, features.new_full((1, features.shape[1]), -math.inf)], dim=0)
@@ -210,8 +216,17 @@ class PackedGroupNorm(nn.Module):
         n, c = x.shape
         if c != self.num_channels:
             raise ValueError(f"PackedGroupNorm expects {self.num_channels} channels, got input {tuple(x.shape)}")
-        ids, b = _cloud_ids(lengths, n, x.device)
         g = self.num_groups
+        sizes = _cloud_sizes(lengths, n)
+        # torch's fused group norm (the same statistics): one call when the clouds have one size, else one per cloud
+        if n and min(sizes) == max(sizes):
+            y = F.group_norm(x.reshape(len(sizes), sizes[0], c).transpose(1, 2), g, self.weight, self.bias, self.eps)
+            return y.transpose(1, 2).reshape(n, c)
+        if len(sizes) <= _NATIVE_NORM_CLOUDS:
+            parts = [F.group_norm(part.T[None], g, self.weight, self.bias, self.eps)[0].T
+                     for part in x.split(sizes) if part.shape[0]]
+            return torch.cat(parts, 0) if parts else x * self.weight
+        ids, b = _cloud_ids(lengths, n, x.device)
         xg = x.reshape(n, g, c // g)
         count = torch.zeros(b, dtype=x.dtype, device=x.device).index_add_(0, ids, x.new_ones(n)) * (c // g)
         count = count.clamp(min=1)[:, None]
@@ -303,10 +318,10 @@ class KPConvBlock(nn.Module):
         super().__init__()
         self.conv = KPConv(in_channels, out_channels, kernel_size, radius=radius, sigma=sigma,
                            bias=_check_flag(bias, "bias"),
-                           neighbor_count=_check_choice(kpconv_normalization, "kpconv_normalization", _COUNT_MODES),
-                           init=_check_choice(kpconv_init, "kpconv_init", _INIT_MODES),
-                           distance=_check_choice(kpconv_distance, "kpconv_distance", _DISTANCE_MODES),
-                           kernel_disposition=_check_choice(kernel_disposition, "kernel_disposition", _DISPOSITIONS))
+                           neighbor_count=check_option(kpconv_normalization, "kpconv_normalization", _COUNT_MODES),
+                           init=check_option(kpconv_init, "kpconv_init", _INIT_MODES),
+                           distance=check_option(kpconv_distance, "kpconv_distance", _DISTANCE_MODES),
+                           kernel_disposition=check_option(kernel_disposition, "kernel_disposition", _DISPOSITIONS))
         self.norm = PackedGroupNorm(group_norm, out_channels)
 
     def forward(self, features: Tensor, query_points: Tensor, support_points: Tensor, neighbors: Tensor,
@@ -366,7 +381,7 @@ class ResidualBlock(nn.Module):
             raise ValueError(f"out_channels must be >= 4 for a residual block, got {out_channels}")
         bias = _check_flag(bias, "bias")
         self.strided = strided
-        self.pool_padding = _check_choice(pool_padding, "pool_padding", POOL_PADDINGS)
+        self.pool_padding = check_option(pool_padding, "pool_padding", POOL_PADDINGS)
         self.unary1 = UnaryBlock(in_channels, mid, group_norm, bias=bias) if in_channels != mid else None
         self.conv = KPConvBlock(mid, mid, kernel_size, radius=radius, sigma=sigma, group_norm=group_norm, bias=bias,
                                 kpconv_normalization=kpconv_normalization, kernel_disposition=kernel_disposition,
@@ -471,7 +486,7 @@ def _subsample_zero_origin(points: Tensor, voxel_size: float, lengths: Tensor) -
 def build_pyramid(points: Any, lengths: Any = None, *, num_stages: int, voxel_size: float,
                   radius_multiplier: float, neighbor_limits: Sequence[int], neighbor_order: str = "nearest",
                   subsample_origin: str = "cloud_min") -> Pyramid:
-    """Subsample a packed batch into a KPConv pyramid and compute all neighbour indices (CAST section 1.0).
+    """Subsample a packed batch into a KPConv pyramid and compute all neighbour indices (CAST's data preparation).
 
     Level 0 is ``points`` as given (already voxelized by the data loader, at ``voxel_size`` or at the
     data voxel :attr:`BackboneConfig.input_voxel_size`); level i >= 1 is the voxel barycentres of level
@@ -535,8 +550,8 @@ def build_pyramid(points: Any, lengths: Any = None, *, num_stages: int, voxel_si
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not v > 0 \
                 or not math.isfinite(v):
             raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-    order = _check_choice(neighbor_order, "neighbor_order", NEIGHBOR_ORDERS)
-    origin = _check_choice(subsample_origin, "subsample_origin", SUBSAMPLE_ORIGINS)
+    order = check_option(neighbor_order, "neighbor_order", NEIGHBOR_ORDERS)
+    origin = check_option(subsample_origin, "subsample_origin", SUBSAMPLE_ORIGINS)
     if isinstance(points, Tensor):
         device = points.device
         pts = points.detach().cpu()
@@ -683,7 +698,7 @@ class BackboneConfig(ConfigSection):
                                ("kpconv_normalization", _COUNT_MODES), ("pool_padding", POOL_PADDINGS),
                                ("kernel_disposition", _DISPOSITIONS), ("kpconv_init", _INIT_MODES),
                                ("kpconv_distance", _DISTANCE_MODES)):
-            _check_choice(getattr(self, field), f"{name}.{field}", options)
+            check_option(getattr(self, field), f"{name}.{field}", options)
         for field in ("bias", "decoder_norm"):
             object.__setattr__(self, field, _check_flag(getattr(self, field), f"{name}.{field}"))
 
@@ -761,7 +776,7 @@ PRESETS: dict[str, BackboneConfig] = _presets()
 
 
 class KPConvFPN(nn.Module):
-    """The multi-level KPConv encoder-decoder of CAST / MT-PCR (section 1.1 of the reference).
+    """The multi-level KPConv encoder-decoder of CAST / MT-PCR (the backbone of `docs/guide/mtpcr.md`).
 
     Level 0: KPConvBlock(input_dim -> init_dim), ResidualBlock(init_dim -> 2 init_dim). Level i >= 1:
     strided ResidualBlock(C -> C) at the level i - 1 radius, then ResidualBlock(C -> 2C) and
@@ -834,7 +849,7 @@ class KPConvFPN(nn.Module):
         self.widths = widths
         conv_opts = dict(bias=bias, kpconv_normalization=kpconv_normalization, kernel_disposition=kernel_disposition,
                          kpconv_init=kpconv_init, kpconv_distance=kpconv_distance)
-        pool_padding = _check_choice(pool_padding, "pool_padding", POOL_PADDINGS)
+        pool_padding = check_option(pool_padding, "pool_padding", POOL_PADDINGS)
 
         def res(cin: int, cout: int, level: int, strided: bool = False) -> ResidualBlock:
             return ResidualBlock(cin, cout, kernel_size, radius=init_radius * 2**level,

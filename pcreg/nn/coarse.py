@@ -39,6 +39,7 @@ from .attention import (
     SpotGuidedCrossAttention,
     select_seeds,
     select_spots,
+    spot_neighborhoods,
 )
 from .backbone import UnaryBlock
 from .hybrid import CoarseMatchingStack
@@ -317,6 +318,8 @@ class SpotGuidedCoarseMatching(nn.Module):
             up_s = squared_distances(s_nd, s_sp).argmin(1)
             down_t, wdown_t = self._down_weights(t_sp, t_nd)
             down_s, wdown_s = self._down_weights(s_sp, s_nd)
+            near_t = spot_neighborhoods(d_t[None], k=self.spot_neighbors, spot_k=self.spot_k)
+            near_s = spot_neighborhoods(d_s[None], k=self.spot_neighbors, spot_k=self.spot_k)
         emb_t = emb_s = None
         if self.superpoint_stack.embedding is not None:
             emb_t, emb_s = self.superpoint_stack.embedding(t_sp[None]), self.superpoint_stack.embedding(s_sp[None])
@@ -345,19 +348,20 @@ class SpotGuidedCoarseMatching(nn.Module):
             compat_t.append(c_t)
             compat_s.append(c_s)
             f_t, f_s = self._sparse_attention(b, f_t, f_s, conf_t.detach(), c_t, m_t, conf_s.detach(), c_s, m_s,
-                                              d_t, d_s)
+                                              d_t, d_s, near_t, near_s)
         return CoarseMatchingOutput(f_t, f_s, tuple(scores), torch.stack(compat_t, 1), torch.stack(compat_s, 1))
 
     def _sparse_attention(self, b: int, f_t: Tensor, f_s: Tensor, conf_t: Tensor, c_t: Tensor, m_t: Tensor,
-                          conf_s: Tensor, c_s: Tensor, m_s: Tensor, d_t: Tensor, d_s: Tensor) -> tuple[Tensor, Tensor]:
+                          conf_s: Tensor, c_s: Tensor, m_s: Tensor, d_t: Tensor, d_s: Tensor,
+                          near_t: tuple[Tensor, Tensor], near_s: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
         seeds = [select_seeds(conf[None], c[None].detach(), self.num_seeds, self.seed_threshold,
                               criterion=self.seed_criterion) for conf, c in ((conf_t, c_t), (conf_s, c_s))]
         f_t = self.seed_attention[b](f_t[None], *seeds[0])[0]
         f_s = self.seed_attention[b](f_s[None], *seeds[1])[0]
         spots_t = select_spots(conf_t[None], m_t[None], d_t[None], d_s[None], k=self.spot_neighbors,
-                               spots=self.spots, spot_k=self.spot_k)
+                               spots=self.spots, spot_k=self.spot_k, neighbors=(near_t[0], near_s[1]))
         spots_s = select_spots(conf_s[None], m_s[None], d_s[None], d_t[None], k=self.spot_neighbors,
-                               spots=self.spots, spot_k=self.spot_k)
+                               spots=self.spots, spot_k=self.spot_k, neighbors=(near_s[0], near_t[1]))
         new_t = self.spot_attention[b](f_t[None], f_s[None], *spots_t)[0]
         new_s = self.spot_attention[b](f_s[None], f_t[None], *spots_s)[0]
         return new_t, new_s

@@ -1,6 +1,6 @@
 """CAST's correspondence outlier filter: attention guided by pairwise length compatibility (PointDSC-like).
 
-:class:`CompatibilityGraphFilter` (CAST's ``CompatibilityGraphEmbedding``, section 1.4 of the CAST reference)
+:class:`CompatibilityGraphFilter` (CAST's ``CompatibilityGraphEmbedding``, CAST, Huang et al., NeurIPS 2024)
 scores K putative keypoint correspondences ``(p_i, x_i)`` (target point, source point) with inlier logits; the
 weights of the initial pose are ``sigmoid(logits)``. :func:`length_compatibility` is its compatibility matrix
 ``beta``. One correspondence set at a time (unbatched, as CAST).
@@ -22,7 +22,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..validation import check_bool, check_option, check_scalar
-from .attention import MultiHeadAttention, _check_tensor, _shape
+from ._common import _check_tensor, _shape
+from .attention import MultiHeadAttention
 from .matching import _unary_block
 
 __all__ = ["FILTER_SIGMA_3DMATCH", "FILTER_SIGMA_KITTI", "length_compatibility", "CompatibilityGraphFilter"]

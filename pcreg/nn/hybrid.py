@@ -27,6 +27,7 @@ import torch
 from torch import Tensor, nn
 
 from ..serialization.core import CELL_ALIGNMENTS
+from ..validation import check_option
 from .attention import GeometricStructureEmbedding, LinearTransformerLayer, RPETransformerLayer, TransformerLayer
 from .mamba import MAMBA_INITS, MAMBA_LAYERS, MambaEncoder
 
@@ -37,12 +38,6 @@ BLOCKS = ("hybrid", "geometric", "transformer", "mamba")
 
 CROSS_ATTENTIONS = ("full", "linear")
 """Accepted values of ``cross_attention``."""
-
-
-def _check_choice(value: str, name: str, options: Sequence[str]) -> str:
-    if value not in options:
-        raise ValueError(f"{name} must be one of {', '.join(map(repr, options))}; got {value!r}")
-    return value
 
 
 def _check_cloud(feats: Tensor, points: Tensor, name: str, d_model: int) -> None:
@@ -111,8 +106,8 @@ class CoarseMatchingBlock(nn.Module):
     ) -> None:
         super().__init__()
         self.d_model = d_model
-        self.block = _check_choice(block, "block", BLOCKS)
-        self.cross_attention = _check_choice(cross_attention, "cross_attention", CROSS_ATTENTIONS)
+        self.block = check_option(block, "block", BLOCKS)
+        self.cross_attention = check_option(cross_attention, "cross_attention", CROSS_ATTENTIONS)
         if not isinstance(order, str):
             raise TypeError(f"order must be one serialization order (a str), got {order!r}; a stack takes a list "
                             "as orders")
@@ -123,9 +118,9 @@ class CoarseMatchingBlock(nn.Module):
                                            cell_alignment=cell_alignment)
         else:
             # validated here too, so that a bad value fails whatever the block
-            _check_choice(mamba_layer, "mamba_layer", MAMBA_LAYERS)
-            _check_choice(mamba_init, "mamba_init", MAMBA_INITS)
-            _check_choice(cell_alignment, "cell_alignment", CELL_ALIGNMENTS)
+            check_option(mamba_layer, "mamba_layer", MAMBA_LAYERS)
+            check_option(mamba_init, "mamba_init", MAMBA_INITS)
+            check_option(cell_alignment, "cell_alignment", CELL_ALIGNMENTS)
             if block == "geometric":
                 self.self_stage = RPETransformerLayer(d_model, num_heads, dropout)
             else:
@@ -226,7 +221,7 @@ class CoarseMatchingStack(nn.Module):
         order_list = [orders] if isinstance(orders, str) else list(orders)
         if not order_list:
             raise ValueError("orders must name at least one serialization order")
-        self.block = _check_choice(block, "block", BLOCKS)
+        self.block = check_option(block, "block", BLOCKS)
         self.blocks = nn.ModuleList(
             CoarseMatchingBlock(d_model, num_heads, block=block, cross_attention=cross_attention,
                                 order=order_list[i % len(order_list)], grid_size=grid_size, depth=depth,

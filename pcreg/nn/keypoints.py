@@ -1,4 +1,4 @@
-"""CAST's attentive keypoint detector and descriptor (RSKDD / USIP style; section 1.2 of the CAST reference).
+"""CAST's attentive keypoint detector and descriptor (RSKDD / USIP style; CAST, Huang et al., NeurIPS 2024).
 
 One keypoint per semi-dense (level-2) node: a convex combination of the node's ``k`` nearest level-1 points
 (CAST: k = 32; the caller builds the neighbour indices, e.g. with :func:`pcreg.ops.knn`), with a scalar
@@ -24,7 +24,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..validation import check_bool, check_scalar
-from .attention import _check_tensor, _safe_softmax, _shape
+from ._common import _check_tensor, _shape
+from .attention import _safe_softmax
 from .backbone import UnaryBlock
 from .matching import _unary_block
 

@@ -23,6 +23,24 @@ each with pcreg's behaviour as default:
 - ``kernel_disposition="random"``: the shipped disposition turned by a random angle about z and moved by
   N(0, 0.01) noise, drawn per layer (default ``"fixed"``: the shipped disposition as is);
 - ``bias=True``: a learned (C_out,) bias.
+
+Two implementations of the same functions (``backend`` of :func:`kernel_influence`,
+:func:`kernel_point_conv` and :class:`KPConv`):
+
+- ``"torch"``: the influence from tensor expressions, then the gathered (Nq, K, C_in) neighbour features, a
+  bmm to (Nq, P, C_in) and a matmul with the weights (any device and dtype, any order of derivatives);
+- ``"numba"``: the CPU kernels of :mod:`pcreg.nn._kpconv_kernels`, exposed as the custom ops
+  ``pcreg::kpconv_influence`` and ``pcreg::kpconv_aggregate`` (``_bwd``), the latter with a hand-written
+  backward (first derivatives only). The influence is computed in one pass; the aggregation fuses the
+  gather and the bmm (skipping zero influences) into a (Nq, P, C_in) block already divided by ``n(q)``,
+  which one torch matmul multiplies by the weights (BLAS speed); the feature gradient runs over fixed
+  chunks of queries with private buffers summed in a fixed order. Results agree with ``"torch"`` to float
+  rounding and do not depend on the number of threads; timings against ``"torch"`` are in the kernels table
+  of ``benchmarks/bench_training.py``.
+- ``"auto"`` (default): ``"numba"`` for float32/float64 CPU features when no gradient has to flow into the
+  points or kernel points through an influence computed in the call, else ``"torch"``; with
+  ``distance="direct"`` the influence itself stays on ``"torch"`` (torch's float32 square root is not
+  correctly rounded, and ``"direct"`` promises the authors' rounding).
 """
 
 from __future__ import annotations
@@ -36,7 +54,13 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["KPConv", "kernel_influence", "kernel_point_conv", "load_kernel_points", "random_kernel_points"]
+from ._common import _np
+
+__all__ = ["BACKENDS", "KPConv", "kernel_influence", "kernel_point_conv", "load_kernel_points",
+           "random_kernel_points"]
+
+BACKENDS = ("auto", "torch", "numba")
+"""Accepted values of ``backend`` in :func:`kernel_influence`, :func:`kernel_point_conv` and :class:`KPConv`."""
 
 _KERNEL_FILES = {15: "kernel_points_15.txt"}
 _COUNT_MODES = ("valid", "positive")
@@ -44,6 +68,7 @@ _DISTANCE_MODES = ("expanded", "direct")
 _INIT_MODES = ("fan_in", "torch")
 _DISPOSITIONS = ("fixed", "random")
 _KERNEL_NOISE = 0.01  # std of the kernel-point jitter, in units of the radius (the authors' load_kernels)
+_KERNEL_DTYPES = (torch.float32, torch.float64)
 
 
 @lru_cache(maxsize=None)
@@ -194,8 +219,7 @@ def _check_inputs(features: Tensor, query_points: Tensor, support_points: Tensor
 
 def _influence(query_points: Tensor, support_points: Tensor, neighbors: Tensor, kernel_points: Tensor,
                sigma: float, distance: str = "expanded") -> Tensor:
-    needs_grad = torch.is_grad_enabled() and any(
-        t.requires_grad for t in (query_points, support_points, kernel_points))
+    needs_grad = _geometry_needs_grad(query_points, support_points, kernel_points)
     with torch.set_grad_enabled(needs_grad):
         nbrs = neighbors.long()
         valid = nbrs < support_points.shape[0]
@@ -217,8 +241,170 @@ def _influence(query_points: Tensor, support_points: Tensor, neighbors: Tensor, 
         return influence * valid[..., None].to(dtype)
 
 
+# -------------------------------------------------------------------------------------------------- numba
+
+
+def _geometry_needs_grad(*tensors: Tensor) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+@torch.library.custom_op("pcreg::kpconv_influence", mutates_args=(), device_types="cpu")
+def _influence_op(query_points: Tensor, support_points: Tensor, neighbors: Tensor, kernel_points: Tensor,
+                  sigma: float, expanded: bool) -> Tensor:
+    """Numba influence (no autograd); points in one float dtype, kernel points in the working dtype."""
+    from ._kpconv_kernels import influence_forward
+
+    dtype = kernel_points.dtype
+    out = torch.empty(neighbors.shape + (kernel_points.shape[0],), dtype=dtype)
+    consts = np.array([1.0, 2.0, sigma, np.inf], dtype=_np(kernel_points).dtype)
+    influence_forward(_np(query_points), _np(support_points), _np(neighbors), _np(kernel_points), consts,
+                      bool(expanded), out.view(neighbors.shape[0], neighbors.shape[1] * kernel_points.shape[0]).numpy())
+    return out
+
+
+@_influence_op.register_fake
+def _(query_points, support_points, neighbors, kernel_points, sigma, expanded):
+    return kernel_points.new_empty(neighbors.shape + (kernel_points.shape[0],))
+
+
+def _influence_numba(query_points: Tensor, support_points: Tensor, neighbors: Tensor, kernel_points: Tensor,
+                     sigma: float, distance: str) -> Tensor:
+    pdtype = torch.promote_types(query_points.dtype, support_points.dtype)
+    dtype = torch.promote_types(kernel_points.dtype, support_points.dtype)
+    return _influence_op(query_points.detach().to(pdtype), support_points.detach().to(pdtype), neighbors.long(),
+                         kernel_points.detach().to(dtype), float(sigma), distance == "expanded")
+
+
+def _influence_backend(backend: str, query_points: Tensor, support_points: Tensor, kernel_points: Tensor,
+                       distance: str) -> str:
+    """The backend of :func:`kernel_influence` (``"numba"`` raises when it cannot run these inputs)."""
+    if backend == "torch" or (backend == "auto" and distance == "direct"):  # "direct": torch's rounding
+        return "torch"
+    problem = None
+    for name, t in (("query_points", query_points), ("support_points", support_points),
+                    ("kernel_points", kernel_points)):
+        if t.device.type != "cpu" or t.dtype not in _KERNEL_DTYPES:
+            problem = (f"float32/float64 CPU tensors, got {name} {str(t.dtype).removeprefix('torch.')} on "
+                       f"{t.device}; cast it (.float()) or")
+            break
+        if _geometry_needs_grad(t):
+            problem = (f"no gradient with respect to the points, got {name} that requires grad; detach it, run "
+                       f"under torch.no_grad(), or")
+            break
+    if problem is None:
+        return "numba"
+    if backend == "numba":
+        raise ValueError(f"backend='numba' of kernel_influence needs {problem} use backend='torch' (or 'auto')")
+    return "torch"
+
+
+@torch.library.custom_op("pcreg::kpconv_aggregate", mutates_args=(), device_types="cpu")
+def _aggregate_op(features: Tensor, neighbors: Tensor, influence: Tensor, counted: Tensor) -> tuple[Tensor, Tensor]:
+    """Numba aggregation: ``ws`` (Nq, P, C_in), the influence-weighted neighbour features divided by the count,
+    and the count ``n(q)`` (Nq,) of the valid neighbours ``j`` with ``counted[j]``, at least 1."""
+    from ._kpconv_kernels import aggregate_forward
+
+    nq = neighbors.shape[0]
+    ws = features.new_empty(nq, influence.shape[2], features.shape[1])
+    count = features.new_empty(nq)
+    aggregate_forward(_np(features), _np(neighbors), _np(influence), _np(counted), ws.numpy(), count.numpy())
+    return ws, count
+
+
+@_aggregate_op.register_fake
+def _(features, neighbors, influence, counted):
+    nq = neighbors.shape[0]
+    return features.new_empty(nq, influence.shape[2], features.shape[1]), features.new_empty(nq)
+
+
+@torch.library.custom_op("pcreg::kpconv_aggregate_bwd", mutates_args=(), device_types="cpu")
+def _aggregate_bwd_op(grad: Tensor, features: Tensor, neighbors: Tensor, influence: Tensor, count: Tensor,
+                      need_features: bool, need_influence: bool) -> tuple[Tensor, Tensor]:
+    """Numba backward: ``(d features, d influence)``; a gradient not asked for is an empty tensor."""
+    from ._kpconv_kernels import aggregate_backward_features, aggregate_backward_influence, backward_chunks, sum_chunks
+
+    g, nb, inf, cnt = _np(grad.to(features.dtype)), _np(neighbors), _np(influence), _np(count)
+    df = features.new_empty(features.shape if need_features else (0,))
+    dinf = influence.new_empty(influence.shape if need_influence else (0,))
+    if need_features:
+        nchunks = backward_chunks(nb.shape[0])
+        if nchunks == 1:
+            aggregate_backward_features(g, nb, inf, cnt, df.numpy()[None])
+        else:
+            part = np.empty((nchunks,) + tuple(features.shape), dtype=g.dtype)
+            aggregate_backward_features(g, nb, inf, cnt, part)
+            sum_chunks(part, df.numpy())
+    if need_influence:
+        aggregate_backward_influence(g, _np(features), nb, cnt, dinf.numpy())
+    return df, dinf
+
+
+@_aggregate_bwd_op.register_fake
+def _(grad, features, neighbors, influence, count, need_features, need_influence):
+    return (features.new_empty(features.shape if need_features else (0,)),
+            influence.new_empty(influence.shape if need_influence else (0,)))
+
+
+def _aggregate_setup_context(ctx, inputs, output):
+    features, neighbors, influence, counted = inputs
+    ctx.save_for_backward(features, neighbors, influence, output[1])
+    ctx.mark_non_differentiable(output[1])
+
+
+def _aggregate_backward(ctx, dws, dcount):
+    features, neighbors, influence, count = ctx.saved_tensors
+    need_f, need_inf = ctx.needs_input_grad[0], ctx.needs_input_grad[2]
+    if dws is None or not (need_f or need_inf):
+        return None, None, None, None
+    df, dinf = _aggregate_bwd_op(dws.contiguous(), features, neighbors, influence, count, need_f, need_inf)
+    return (df if need_f else None), None, (dinf if need_inf else None), None
+
+
+_aggregate_op.register_autograd(_aggregate_backward, setup_context=_aggregate_setup_context)
+
+
+def _conv_backend(backend: str, features: Tensor, weights: Tensor, query_points: Tensor, support_points: Tensor,
+                  kernel_points: Tensor, influence: Tensor | None) -> str:
+    """The backend of :func:`kernel_point_conv` (``"numba"`` raises when it cannot run these inputs)."""
+    if backend == "torch":
+        return backend
+    problem = None
+    if features.device.type != "cpu" or features.dtype not in _KERNEL_DTYPES:
+        problem = (f"float32/float64 CPU features, got features {str(features.dtype).removeprefix('torch.')} on "
+                   f"{features.device}; cast them (features.float()) or")
+    elif not weights.dtype.is_floating_point:
+        problem = f"floating-point weights, got weights {weights.dtype}; cast them or"
+    elif influence is not None and (influence.device.type != "cpu" or not influence.dtype.is_floating_point):
+        problem = (f"a floating-point CPU influence, got influence {influence.dtype} on {influence.device}; "
+                   f"recompute it with kernel_influence or")
+    if problem is not None:
+        if backend == "numba":
+            raise ValueError(f"backend='numba' of kernel_point_conv needs {problem} use backend='torch' (or 'auto')")
+        return "torch"
+    if backend == "auto" and influence is None and _geometry_needs_grad(query_points, support_points, kernel_points):
+        return "torch"  # gradients into the geometry: the torch path
+    return "numba"
+
+
+def _conv_numba(features: Tensor, query_points: Tensor, support_points: Tensor, neighbors: Tensor,
+                kernel_points: Tensor, weights: Tensor, sigma: float, neighbor_count: str,
+                influence: Tensor | None, distance: str) -> Tensor:
+    if influence is None:  # differentiable torch influence when the geometry needs grad (backend="numba")
+        ib = _influence_backend("auto", query_points, support_points, kernel_points, distance)
+        influence = (_influence_numba if ib == "numba" else _influence)(
+            query_points, support_points, neighbors, kernel_points, sigma, distance)
+    dtype = features.dtype
+    if neighbor_count == "valid":
+        counted = torch.ones(features.shape[0], dtype=torch.bool)
+    else:
+        counted = features.detach().sum(dim=1) > 0
+    ws, _ = _aggregate_op(features, neighbors.long(), influence.to(dtype), counted)
+    p, c_in, c_out = weights.shape
+    return ws.reshape(ws.shape[0], p * c_in) @ weights.to(dtype).reshape(p * c_in, c_out)
+
+
 def kernel_influence(query_points: Tensor, support_points: Tensor, neighbors: Tensor, kernel_points: Tensor,
-                     sigma: float, *, distance: str = "expanded") -> Tensor:
+                     sigma: float, *, distance: str = "expanded", backend: str = "auto") -> Tensor:
     """The linear influence ``h(||(x_j - q) - k_p||)`` of every kernel point on every neighbour.
 
     It depends on the geometry only, so convolutions sharing queries, supports, neighbourhoods, kernel and
@@ -228,7 +414,11 @@ def kernel_influence(query_points: Tensor, support_points: Tensor, neighbors: Te
     float32 the cancellation moves an influence by at most about 5e-4, only for a neighbour lying on a
     kernel point); ``"direct"`` sums the squared differences ``o - k`` as the authors' code does (more
     memory, the authors' rounding). Padding slots get influence 0. It is differentiable with respect to
-    points that require grad (finite at coincident points), else computed without building a graph.
+    points that require grad (finite at coincident points), else computed without building a graph. The
+    ``"numba"`` backend evaluates the same expressions in the same order in one pass without temporaries,
+    with a correctly rounded square root (torch's float32 one is not), so results may differ from
+    ``"torch"`` in the last bit; it computes no gradient. ``"auto"`` takes it for ``"expanded"`` when no
+    point or kernel point requires grad, and keeps ``"direct"``, the authors' rounding, on ``"torch"``.
 
     Args:
         query_points: (Nq, 3) output positions.
@@ -237,6 +427,8 @@ def kernel_influence(query_points: Tensor, support_points: Tensor, neighbors: Te
         kernel_points: (P, 3) kernel points, already scaled by the radius.
         sigma: influence distance of each kernel point, > 0.
         distance: ``"expanded"`` (default) or ``"direct"`` (the authors' code), see above.
+        backend: ``"auto"`` (default), ``"torch"`` or ``"numba"`` (float32/float64 CPU tensors that need no
+            gradient); see the module docstring.
 
     Returns:
         (Nq, K, P) influences in [0, 1], in the dtype of ``kernel_points`` promoted with the points'.
@@ -252,10 +444,16 @@ def kernel_influence(query_points: Tensor, support_points: Tensor, neighbors: Te
         >>> kp = torch.zeros(1, 3)                              # one kernel point at the query
         >>> kernel_influence(pts[:1], pts, torch.tensor([[0, 1, 2]]), kp, sigma=0.2)[0, :, 0]
         tensor([1.0000, 0.5000, 0.0000])
+        >>> ref = kernel_influence(pts[:1], pts, torch.tensor([[0, 1, 2]]), kp, sigma=0.2, backend="torch")
+        >>> bool(torch.allclose(ref, kernel_influence(pts[:1], pts, torch.tensor([[0, 1, 2]]), kp, 0.2)))
+        True
     """
     s = _positive(sigma, "sigma")
     _check_mode(distance, "distance", _DISTANCE_MODES)
+    _check_mode(backend, "backend", BACKENDS)
     _check_geometry(query_points, support_points, neighbors, kernel_points)
+    if _influence_backend(backend, query_points, support_points, kernel_points, distance) == "numba":
+        return _influence_numba(query_points, support_points, neighbors, kernel_points, s, distance)
     return _influence(query_points, support_points, neighbors, kernel_points, s, distance)
 
 
@@ -277,6 +475,7 @@ def kernel_point_conv(
     neighbor_count: Literal["valid", "positive"] = "valid",
     influence: Tensor | None = None,
     distance: Literal["expanded", "direct"] = "expanded",
+    backend: Literal["auto", "torch", "numba"] = "auto",
 ) -> Tensor:
     """Functional rigid KPConv (see the module docstring for the formula).
 
@@ -296,6 +495,12 @@ def kernel_point_conv(
             and ``sigma``, to reuse it across convolutions with the same geometry; None computes it.
         distance: how :func:`kernel_influence` computes distances when ``influence`` is None:
             ``"expanded"`` (default) or ``"direct"`` (the authors' code).
+        backend: ``"auto"`` (default), ``"torch"`` or ``"numba"`` (see the module docstring). ``"numba"``
+            needs float32/float64 CPU features (weights and ``influence`` are cast to their dtype) and gives
+            first derivatives with respect to ``features``, ``weights`` and a passed ``influence``; with
+            points that require grad and no ``influence`` it computes the influence with the torch
+            expressions, so the gradient reaches the points too. ``"auto"`` takes it unless the features are
+            on another device or dtype, or an influence computed here needs gradients into the points.
 
     Returns:
         (Nq, C_out) features, in the dtype of ``features``.
@@ -309,7 +514,8 @@ def kernel_point_conv(
     Raises:
         TypeError: non-tensor inputs or a non-integer ``neighbors``.
         ValueError: mismatched shapes, indices outside [0, Ns], inputs on several devices, bad ``sigma``,
-            an ``influence`` of the wrong shape.
+            an ``influence`` of the wrong shape, an unknown ``backend`` or ``backend="numba"`` with inputs
+            it cannot run.
 
     Examples:
         >>> import torch
@@ -318,21 +524,29 @@ def kernel_point_conv(
         >>> nbrs = torch.tensor([[0, 1, 2], [1, 0, 3]])  # 3 = padding
         >>> kp = torch.from_numpy(load_kernel_points(15, 0.15)).float()
         >>> w = torch.ones(15, 2, 4)
-        >>> kernel_point_conv(torch.ones(3, 2), pts[:2], pts, nbrs, kp, w, sigma=0.1).shape
+        >>> out = kernel_point_conv(torch.ones(3, 2), pts[:2], pts, nbrs, kp, w, sigma=0.1)
+        >>> out.shape
         torch.Size([2, 4])
+        >>> ref = kernel_point_conv(torch.ones(3, 2), pts[:2], pts, nbrs, kp, w, sigma=0.1, backend="torch")
+        >>> bool(torch.allclose(out, ref, atol=1e-6))
+        True
     """
     s = _positive(sigma, "sigma")
     _check_mode(neighbor_count, "neighbor_count", _COUNT_MODES)
     _check_mode(distance, "distance", _DISTANCE_MODES)
+    _check_mode(backend, "backend", BACKENDS)
     _check_inputs(features, query_points, support_points, neighbors, kernel_points, weights)
     nq, k = neighbors.shape
     p = kernel_points.shape[0]
-    if influence is None:
-        influence = _influence(query_points, support_points, neighbors, kernel_points, s, distance)
-    elif not isinstance(influence, Tensor) or tuple(influence.shape) != (nq, k, p):
+    if influence is not None and (not isinstance(influence, Tensor) or tuple(influence.shape) != (nq, k, p)):
         got = tuple(influence.shape) if isinstance(influence, Tensor) else type(influence).__name__
         raise ValueError(f"influence must have shape (Nq, K, P) = {(nq, k, p)} (from kernel_influence with the "
                          f"same points, neighbors and kernel), got {got}")
+    if _conv_backend(backend, features, weights, query_points, support_points, kernel_points, influence) == "numba":
+        return _conv_numba(features, query_points, support_points, neighbors, kernel_points, weights, s,
+                           neighbor_count, influence, distance)
+    if influence is None:
+        influence = _influence(query_points, support_points, neighbors, kernel_points, s, distance)
     nbrs = neighbors.long()
     dtype = features.dtype
     padded = torch.cat([features, features.new_zeros((1, features.shape[1]))], dim=0)
@@ -367,6 +581,8 @@ class KPConv(nn.Module):
         kernel_disposition: ``"fixed"`` (default): the shipped disposition (:func:`load_kernel_points`);
             ``"random"`` (the authors' code): a draw of :func:`random_kernel_points` from torch's global
             generator, made after the weights are initialised, one per layer.
+        backend: ``"auto"`` (default), ``"torch"`` or ``"numba"``, for the convolution and
+            :meth:`influence`; see :func:`kernel_point_conv`. Not part of the state dict.
 
     Attributes:
         weights: (kernel_size, C_in, C_out) parameter.
@@ -392,7 +608,8 @@ class KPConv(nn.Module):
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 15, *, radius: float,
                  sigma: float, bias: bool = False, neighbor_count: Literal["valid", "positive"] = "valid",
                  init: Literal["fan_in", "torch"] = "fan_in", distance: Literal["expanded", "direct"] = "expanded",
-                 kernel_disposition: Literal["fixed", "random"] = "fixed") -> None:
+                 kernel_disposition: Literal["fixed", "random"] = "fixed",
+                 backend: Literal["auto", "torch", "numba"] = "auto") -> None:
         super().__init__()
         for name, v in (("in_channels", in_channels), ("out_channels", out_channels)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -403,6 +620,7 @@ class KPConv(nn.Module):
         self.init = _check_mode(init, "init", _INIT_MODES)
         self.distance = _check_mode(distance, "distance", _DISTANCE_MODES)
         self.kernel_disposition = _check_mode(kernel_disposition, "kernel_disposition", _DISPOSITIONS)
+        self.backend = _check_mode(backend, "backend", BACKENDS)
         self.in_channels = in_channels
         self.out_channels = out_channels
         self.kernel_size = kernel_size
@@ -435,7 +653,7 @@ class KPConv(nn.Module):
         """This layer's (Nq, K, P) kernel influence (see :func:`kernel_influence`), to share with a layer of the
         same ``kernel_points``, ``sigma`` and ``distance`` on the same neighbourhoods (:meth:`same_influence`)."""
         return kernel_influence(query_points, support_points, neighbors, self.kernel_points, self.sigma,
-                                distance=self.distance)
+                                distance=self.distance, backend=self.backend)
 
     def same_influence(self, other: KPConv) -> bool:
         """Whether ``other`` computes the same kernel influence as this layer on any neighbourhoods."""
@@ -448,12 +666,12 @@ class KPConv(nn.Module):
         """Convolve ``features`` (on the supports) onto the queries; see :func:`kernel_point_conv`."""
         out = kernel_point_conv(features, query_points, support_points, neighbors, self.kernel_points, self.weights,
                                 self.sigma, neighbor_count=self.neighbor_count, influence=influence,
-                                distance=self.distance)
+                                distance=self.distance, backend=self.backend)
         return out if self.bias is None else out + self.bias
 
     def extra_repr(self) -> str:
         extra = "".join(f", {name}={getattr(self, name)!r}" for name, default in
                         (("neighbor_count", "valid"), ("init", "fan_in"), ("distance", "expanded"),
-                         ("kernel_disposition", "fixed")) if getattr(self, name) != default)
+                         ("kernel_disposition", "fixed"), ("backend", "auto")) if getattr(self, name) != default)
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, radius={self.radius:g}, "
                 f"sigma={self.sigma:g}, bias={self.bias is not None}{extra}")

@@ -27,7 +27,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..serialization import ORDERS, serialize
-from ..validation import check_bool, check_option
+from ..validation import check_bool, check_option, check_scalar
+from ._common import _FeedForward, _make_norm
 
 __all__ = ["MambaMixer", "MambaBlock", "MambaEncoder", "init_mamba_weights", "MAMBA_LAYERS", "MAMBA_INITS"]
 
@@ -54,12 +55,6 @@ def _selective_scan(*args: Any, **kwargs: Any) -> Tensor:
     from .scan import selective_scan
 
     return selective_scan(*args, **kwargs)
-
-
-def _check_positive_int(value: Any, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be a positive int, got {value!r}")
-    return value
 
 
 class MambaMixer(nn.Module):
@@ -118,14 +113,14 @@ class MambaMixer(nn.Module):
         backend: str = "auto",
     ) -> None:
         super().__init__()
-        self.d_model = _check_positive_int(d_model, "d_model")
-        self.d_state = _check_positive_int(d_state, "d_state")
-        self.d_conv = _check_positive_int(d_conv, "d_conv")
-        self.expand = _check_positive_int(expand, "expand")
+        self.d_model = check_scalar(d_model, "d_model", kind=int, min=1)
+        self.d_state = check_scalar(d_state, "d_state", kind=int, min=1)
+        self.d_conv = check_scalar(d_conv, "d_conv", kind=int, min=1)
+        self.expand = check_scalar(expand, "expand", kind=int, min=1)
         self.d_inner = self.expand * self.d_model
         if dt_rank == "auto":
             dt_rank = math.ceil(self.d_model / 16)
-        self.dt_rank = _check_positive_int(dt_rank, "dt_rank (or 'auto')")
+        self.dt_rank = check_scalar(dt_rank, "dt_rank (or 'auto')", kind=int, min=1)
         if dt_init not in ("random", "constant"):
             raise ValueError(f"dt_init must be one of 'random', 'constant'; got {dt_init!r}")
         if not 0 < dt_min <= dt_max:
@@ -271,8 +266,8 @@ def init_mamba_weights(
         >>> bool(block.mixer.dt_proj.bias.abs().min() > 0)  # the Δ bias is kept
         True
     """
-    n_layer = _check_positive_int(n_layer, "n_layer")
-    n_residuals_per_layer = _check_positive_int(n_residuals_per_layer, "n_residuals_per_layer")
+    n_layer = check_scalar(n_layer, "n_layer", kind=int, min=1)
+    n_residuals_per_layer = check_scalar(n_residuals_per_layer, "n_residuals_per_layer", kind=int, min=1)
     with torch.no_grad():
         for m in module.modules():
             if isinstance(m, nn.Linear) and m.bias is not None and not getattr(m.bias, "_no_reinit", False):
@@ -288,18 +283,6 @@ def init_mamba_weights(
                         nn.init.kaiming_uniform_(lin.weight, a=math.sqrt(5))
                         lin.weight.div_(scale)
     return module
-
-
-class _RMSNorm(nn.Module):
-    """Root-mean-square norm with a learnable scale (no bias)."""
-
-    def __init__(self, d: int, eps: float = 1e-5) -> None:
-        super().__init__()
-        self.eps = eps
-        self.weight = nn.Parameter(torch.ones(d))
-
-    def forward(self, x: Tensor) -> Tensor:
-        return x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * self.weight
 
 
 class _DropPath(nn.Module):
@@ -322,28 +305,22 @@ class _DropPath(nn.Module):
         return f"p={self.p}"
 
 
-def _make_norm(norm: str, d_model: int, eps: float) -> nn.Module:
-    if norm == "layernorm":
-        return nn.LayerNorm(d_model, eps=eps)
-    if norm == "rmsnorm":
-        return _RMSNorm(d_model, eps=eps)
-    raise ValueError(f"norm must be one of 'layernorm', 'rmsnorm'; got {norm!r}")
-
-
 class MambaBlock(nn.Module):
     """Residual Mamba block: pre-norm ``x + drop_path(mixer(norm(x)))`` or post-norm ``norm(x + proj(mixer(x)))``.
 
     Pre-norm (default), with ``F' = norm(F)``: ``F1 = SiLU(DWConv(Linear(F')))``, ``F2 = SiLU(Linear(F'))``,
-    ``F = Linear(SSM(F1) * F2) + F``. Post-norm (``layout="post-norm"``, MT-PCR's ``RPEMambaLayer`` without its
-    feed-forward): ``norm(x + drop_path(proj(mixer(x))))`` with ``proj`` a ``Linear(d_model, d_model)`` with bias.
-    Drop path (stochastic depth) is the identity in eval mode.
+    ``F = Linear(SSM(F1) * F2) + F``; with dropout, ``x + dropout(drop_path(mixer(norm(x))))``. Post-norm
+    (``layout="post-norm"``, MT-PCR's ``RPEMambaLayer`` without its feed-forward):
+    ``norm(x + drop_path(dropout(proj(mixer(x)))))`` with ``proj`` a ``Linear(d_model, d_model)`` with bias.
+    Dropout and drop path (stochastic depth) are the identity in eval mode.
 
     Args:
         d_model: token width.
-        norm: ``"layernorm"`` or ``"rmsnorm"``.
+        norm: ``"layernorm"`` (``nn.LayerNorm``) or ``"rmsnorm"`` (``nn.RMSNorm``).
         drop_path: probability of dropping the residual branch per sample while training.
         norm_eps: epsilon of the norm.
         layout: ``"pre-norm"`` or ``"post-norm"`` (see :data:`MAMBA_LAYERS`).
+        dropout: dropout probability on the residual branch, in [0, 1).
         **mixer_kwargs: passed to :class:`MambaMixer` (``d_state``, ``d_conv``, ``expand``, ``backend``, ...).
 
     Shape:
@@ -357,7 +334,7 @@ class MambaBlock(nn.Module):
         >>> block(torch.randn(1, 7, 16)).shape
         torch.Size([1, 7, 16])
         >>> sorted(n for n, _ in MambaBlock(16, d_state=4, layout="post-norm").named_children())
-        ['drop_path', 'mixer', 'norm', 'proj']
+        ['drop_path', 'dropout', 'mixer', 'norm', 'proj']
     """
 
     def __init__(
@@ -367,11 +344,13 @@ class MambaBlock(nn.Module):
         drop_path: float = 0.0,
         norm_eps: float = 1e-5,
         layout: str = "pre-norm",
+        dropout: float = 0.0,
         **mixer_kwargs: Any,
     ) -> None:
         super().__init__()
-        d_model = _check_positive_int(d_model, "d_model")
+        d_model = check_scalar(d_model, "d_model", kind=int, min=1)
         self.layout = check_option(layout, "layout", MAMBA_LAYERS)
+        dropout = check_scalar(dropout, "dropout", min=0.0, max=1.0, include_max=False)
         if self.layout == "pre-norm":
             self.norm = _make_norm(norm, d_model, norm_eps)
             self.mixer = MambaMixer(d_model, **mixer_kwargs)
@@ -380,32 +359,12 @@ class MambaBlock(nn.Module):
             self.proj = nn.Linear(d_model, d_model)
             self.norm = _make_norm(norm, d_model, norm_eps)
         self.drop_path = _DropPath(drop_path)
-
-    def forward(self, x: Tensor) -> Tensor:
-        if self.layout == "post-norm":
-            return self.norm(x + self.drop_path(self.proj(self.mixer(x))))
-        return x + self.drop_path(self.mixer(self.norm(x)))
-
-
-class _FeedForward(nn.Module):
-    """Residual feed-forward, pre-norm ``x + dropout(fc2(dropout(relu(fc1(norm(x))))))`` or post-norm.
-
-    Post-norm is MT-PCR's ``AttentionOutput``: ``norm(x + dropout(fc2(relu(fc1(x)))))`` (no dropout inside).
-    """
-
-    def __init__(self, d_model: int, hidden: int, dropout: float, norm: str, eps: float, post_norm: bool = False
-                 ) -> None:
-        super().__init__()
-        self.post_norm = post_norm
-        self.norm = _make_norm(norm, d_model, eps)
-        self.fc1 = nn.Linear(d_model, hidden)
-        self.fc2 = nn.Linear(hidden, d_model)
         self.dropout = nn.Dropout(dropout)
 
     def forward(self, x: Tensor) -> Tensor:
-        if self.post_norm:
-            return self.norm(x + self.dropout(self.fc2(F.relu(self.fc1(x)))))
-        return x + self.dropout(self.fc2(self.dropout(F.relu(self.fc1(self.norm(x))))))
+        if self.layout == "post-norm":
+            return self.norm(x + self.drop_path(self.dropout(self.proj(self.mixer(x)))))
+        return x + self.dropout(self.drop_path(self.mixer(self.norm(x))))
 
 
 def _check_order_list(orders: Any, num_layers: int) -> tuple[str, ...]:
@@ -507,8 +466,8 @@ class MambaEncoder(nn.Module):
         **mixer_kwargs: Any,
     ) -> None:
         super().__init__()
-        self.d_model = _check_positive_int(d_model, "d_model")
-        self.num_layers = _check_positive_int(num_layers, "num_layers")
+        self.d_model = check_scalar(d_model, "d_model", kind=int, min=1)
+        self.num_layers = check_scalar(num_layers, "num_layers", kind=int, min=1)
         self.orders = _check_order_list(orders, self.num_layers)
         self.distinct_orders = tuple(dict.fromkeys(self.orders))
         self.grid_size = grid_size
@@ -520,22 +479,20 @@ class MambaEncoder(nn.Module):
         self.cell_alignment = check_option(cell_alignment, "cell_alignment", CELL_ALIGNMENTS)
         if self.cell_alignment == "world" and grid_size is None:
             raise ValueError("cell_alignment='world' needs a grid_size (MT-PCR: 0.02); got grid_size=None")
-        if not 0.0 <= dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {dropout!r}")
         post = self.mamba_layer == "post-norm"
         rng_state = torch.random.get_rng_state() if self.mamba_init == "default" else None
         self.blocks = nn.ModuleList(
-            MambaBlock(d_model, norm=norm, drop_path=drop_path, layout=self.mamba_layer, backend=backend,
-                       **mixer_kwargs)
+            MambaBlock(d_model, norm=norm, drop_path=drop_path, layout=self.mamba_layer, dropout=dropout,
+                       backend=backend, **mixer_kwargs)
             for _ in range(self.num_layers)
         )
-        self.mixer_dropout = nn.Dropout(dropout)
         if ffn_ratio:
             if ffn_ratio < 0:
                 raise ValueError(f"ffn_ratio must be >= 0 (0 or None disables the feed-forward), got {ffn_ratio!r}")
             hidden = max(1, round(ffn_ratio * d_model))
             self.ffns = nn.ModuleList(
-                _FeedForward(d_model, hidden, dropout, norm, 1e-5, post_norm=post) for _ in range(self.num_layers)
+                _FeedForward(d_model, hidden, dropout, norm=norm, post_norm=post, naming="mamba")
+                for _ in range(self.num_layers)
             )
         else:
             self.ffns = None
@@ -561,15 +518,12 @@ class MambaEncoder(nn.Module):
             block.mixer.reset_parameters()
             if block.layout == "post-norm":
                 block.proj.reset_parameters()
-            for norm in (block.norm, None if self.ffns is None else self.ffns[i].norm):
-                if isinstance(norm, nn.LayerNorm):
-                    norm.reset_parameters()
-                elif norm is not None:
-                    norm.weight.fill_(1.0)
+            block.norm.reset_parameters()
             if self.ffns is not None:
+                self.ffns[i].norm.reset_parameters()
                 self.ffns[i].fc1.reset_parameters()
                 self.ffns[i].fc2.reset_parameters()
-        if isinstance(self.final_norm, nn.LayerNorm):
+        if self.final_norm is not None:
             self.final_norm.reset_parameters()
 
     @property
@@ -660,10 +614,7 @@ class MambaEncoder(nn.Module):
                 seq = h.reshape(len(lens), lens[0], self.d_model)
             else:
                 seq = h.new_zeros(len(lens), max(lens), self.d_model).masked_scatter(mask[..., None], h)
-            if block.layout == "post-norm":
-                seq = block.norm(seq + block.drop_path(self.mixer_dropout(block.proj(block.mixer(seq)))))
-            else:
-                seq = seq + self.mixer_dropout(block.drop_path(block.mixer(block.norm(seq))))
+            seq = block(seq)
             if self.ffns is not None:
                 seq = self.ffns[i](seq)
             h = seq.reshape(-1, self.d_model) if mask is None else seq[mask]

@@ -6,14 +6,12 @@ source items (CAST's ``src``). Layers follow the device and dtype of their input
 Contents:
 
 - :func:`dual_softmax`, :func:`mutual_nearest`: the coarse score matrix ``S = softmax_row(F_t F_s^T) *
-  softmax_col(F_t F_s^T)`` and its mutual-max correspondences (sections 1.3 step 5 and "Head and coarse
-  correspondences" of the CAST reference).
-- :func:`matching_confidence`: CAST's per-node confidence, match and geometric compatibility (section 1.3 step 6),
-  the inputs of :func:`pcreg.nn.attention.select_seeds` and :func:`pcreg.nn.attention.select_spots`.
+  softmax_col(F_t F_s^T)`` and its mutual-max correspondences (CAST, Huang et al., NeurIPS 2024).
+- :func:`matching_confidence`: CAST's per-node confidence, match and geometric compatibility, the inputs of :func:`pcreg.nn.attention.select_seeds` and :func:`pcreg.nn.attention.select_spots`.
 - :class:`KeypointMatching`, :class:`KeypointMatches`: the soft virtual correspondence of each target keypoint
-  among its source candidates, its matching logits and its correspondence feature (section 1.4).
+  among its source candidates, its matching logits and its correspondence feature (CAST).
 - :class:`FineMatching`: CAST's dense soft correspondences among the ``k`` nearest target points of each source
-  point, under the initial pose (section 1.5).
+  point, under the initial pose (CAST).
 
 Distances: CAST compares some thresholds with **squared** distances. :func:`matching_confidence` keeps CAST's
 squared-distance compatibility (its ``sigma`` is in squared units, as CAST's ``sigma_c``);
@@ -42,7 +40,8 @@ import torch
 from torch import Tensor, nn
 
 from ..validation import check_bool, check_option, check_scalar
-from .attention import _check_tensor, _safe_softmax, _shape
+from ._common import _check_tensor, _shape
+from .attention import _safe_softmax
 from .backbone import UnaryBlock
 
 __all__ = [
@@ -77,14 +76,6 @@ FINE_PRIOR_RADIUS_KITTI = math.sqrt(FINE_RADIUS_KITTI)
 
 # ----------------------------------------------------------------------------------------------------------------
 # helpers
-
-
-def _check_float(x: Any, name: str, ndim: int, expected: str, *, last: int | None = None) -> Tensor:
-    _check_tensor(x, name, ndim, expected, last=last)
-    if not x.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor of shape {expected}, got dtype {x.dtype}; "
-                        "convert it with .float()")
-    return x
 
 
 def _check_rows(x: Tensor, name: str, n: int, expected: str, ref: str) -> None:
@@ -166,9 +157,9 @@ def dual_softmax(target_feats: Tensor, source_feats: Tensor) -> Tensor:
         >>> s.shape, bool((s.sum(1) <= 1 + 1e-6).all())
         (torch.Size([4, 6]), True)
     """
-    _check_float(target_feats, "target_feats", 2, "(N, C)")
+    _check_tensor(target_feats, "target_feats", 2, "(N, C)", floating=True)
     c = target_feats.shape[1]
-    _check_float(source_feats, "source_feats", 2, f"(M, {c})", last=c)
+    _check_tensor(source_feats, "source_feats", 2, f"(M, {c})", last=c, floating=True)
     logits = target_feats @ source_feats.T
     if logits.numel() == 0:
         return logits
@@ -203,7 +194,7 @@ def mutual_nearest(scores: Tensor, *, mask: Tensor | None = None) -> Tensor:
         >>> mutual_nearest(s).tolist()
         [[0, 0]]
     """
-    _check_float(scores, "scores", 2, "(N, M)")
+    _check_tensor(scores, "scores", 2, "(N, M)", floating=True)
     n, m = scores.shape
     s = scores
     if mask is not None:
@@ -225,13 +216,20 @@ def mutual_nearest(scores: Tensor, *, mask: Tensor | None = None) -> Tensor:
 
 
 def _compat(dist_a: Tensor, dist_b: Tensor, match: Tensor, sigma: float) -> Tensor:
+    if dist_a.device.type == "cpu" and dist_a.dtype in (torch.float32, torch.float64):
+        from ._matching_kernels import mean_compatibility
+
+        out = dist_a.new_empty(dist_a.shape[0])
+        mean_compatibility(dist_a.contiguous().numpy(), dist_b.contiguous().numpy(),
+                           match.long().contiguous().numpy(), 1.0 / sigma, out.numpy())
+        return out
     gathered = dist_b[match][:, match]
     return torch.relu(1.0 - (dist_a - gathered).abs() / sigma).mean(dim=1)
 
 
 def matching_confidence(scores: Tensor, target_dist_sq: Tensor, source_dist_sq: Tensor, sigma: float
                         ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """CAST's matching confidence and geometric compatibility of every node (section 1.3, step 6).
+    """CAST's matching confidence and geometric compatibility of every node (CAST).
 
     Target side: ``m_i = argmax_j S_ij``, ``c_i = mean_j relu(1 - |D_t(i, j) - D_s(m_i, m_j)| / sigma)`` over
     **all** target nodes ``j``, and ``conf_i = max_j S_ij * c_i``. The source side is symmetric (``argmax`` over
@@ -268,13 +266,13 @@ def matching_confidence(scores: Tensor, target_dist_sq: Tensor, source_dist_sq: 
         >>> tm.tolist(), bool(torch.allclose(tk, torch.ones(5)))
         ([0, 1, 2, 3, 4], True)
     """
-    _check_float(scores, "scores", 2, "(N, M)")
+    _check_tensor(scores, "scores", 2, "(N, M)", floating=True)
     n, m = scores.shape
-    _check_float(target_dist_sq, "target_dist_sq", 2, f"(N, N) = {(n, n)}")
+    _check_tensor(target_dist_sq, "target_dist_sq", 2, f"(N, N) = {(n, n)}", floating=True)
     if tuple(target_dist_sq.shape) != (n, n):
         raise ValueError(f"target_dist_sq must have shape (N, N) = {(n, n)} (N = scores rows), got "
                          f"{_shape(target_dist_sq)}")
-    _check_float(source_dist_sq, "source_dist_sq", 2, f"(M, M) = {(m, m)}")
+    _check_tensor(source_dist_sq, "source_dist_sq", 2, f"(M, M) = {(m, m)}", floating=True)
     if tuple(source_dist_sq.shape) != (m, m):
         raise ValueError(f"source_dist_sq must have shape (M, M) = {(m, m)} (M = scores columns), got "
                          f"{_shape(source_dist_sq)}")
@@ -317,7 +315,7 @@ class KeypointMatches(NamedTuple):
 
 
 class KeypointMatching(nn.Module):
-    """CAST's sparse keypoint matching: a soft virtual correspondence of each target keypoint (section 1.4).
+    """CAST's sparse keypoint matching: a soft virtual correspondence of each target keypoint (CAST).
 
     One pcreg module for two of CAST's: its ``KeypointMatching`` and the ``corres_embedding`` unary block that CAST
     applies to its output at model level (here :attr:`feature`).
@@ -412,18 +410,18 @@ class KeypointMatching(nn.Module):
                 candidate_descriptors: Tensor, candidate_sigma: Tensor, candidate_mask: Tensor) -> KeypointMatches:
         """Match each anchor (target keypoint) against its candidates; see the class docstring."""
         d = self.descriptor_dim
-        _check_float(anchor_descriptors, "anchor_descriptors", 2, f"(K, {d})", last=d)
+        _check_tensor(anchor_descriptors, "anchor_descriptors", 2, f"(K, {d})", last=d, floating=True)
         k = anchor_descriptors.shape[0]
-        _check_float(anchor_sigma, "anchor_sigma", 1, "(K,)")
+        _check_tensor(anchor_sigma, "anchor_sigma", 1, "(K,)", floating=True)
         _check_rows(anchor_sigma, "anchor_sigma", k, "(K,)", "anchor_descriptors")
-        _check_float(candidate_points, "candidate_points", 3, "(K, P, 3)", last=3)
+        _check_tensor(candidate_points, "candidate_points", 3, "(K, P, 3)", last=3, floating=True)
         _check_rows(candidate_points, "candidate_points", k, "(K, P, 3)", "anchor_descriptors")
         p = candidate_points.shape[1]
-        _check_float(candidate_descriptors, "candidate_descriptors", 3, f"(K, P, {d})", last=d)
+        _check_tensor(candidate_descriptors, "candidate_descriptors", 3, f"(K, P, {d})", last=d, floating=True)
         if tuple(candidate_descriptors.shape[:2]) != (k, p):
             raise ValueError(f"candidate_descriptors must have shape (K, P, {d}) = {(k, p, d)}, got "
                              f"{_shape(candidate_descriptors)}")
-        _check_float(candidate_sigma, "candidate_sigma", 2, f"(K, P) = {(k, p)}")
+        _check_tensor(candidate_sigma, "candidate_sigma", 2, f"(K, P) = {(k, p)}", floating=True)
         if tuple(candidate_sigma.shape) != (k, p):
             raise ValueError(f"candidate_sigma must have shape (K, P) = {(k, p)}, got {_shape(candidate_sigma)}")
         if not isinstance(candidate_mask, Tensor) or candidate_mask.dtype != torch.bool:
@@ -463,7 +461,7 @@ class KeypointMatching(nn.Module):
 
 
 class FineMatching(nn.Module):
-    """CAST's fine (dense) matching: a soft correspondence among the ``k`` nearest target points (section 1.5).
+    """CAST's fine (dense) matching: a soft correspondence among the ``k`` nearest target points (CAST).
 
     Both clouds' features go through one shared ``Linear(feature_dim -> descriptor_dim)`` (:attr:`proj`). CAST
     applies this Linear at model level (its ``descriptor``) and passes the descriptors to its ``FineMatching``; the
@@ -541,13 +539,13 @@ class FineMatching(nn.Module):
                 neighbor_indices: Tensor) -> tuple[Tensor, Tensor]:
         """Soft correspondences and weights of the source points; see the class docstring."""
         f = self.feature_dim
-        _check_float(source_points, "source_points", 2, "(S, 3)", last=3)
+        _check_tensor(source_points, "source_points", 2, "(S, 3)", last=3, floating=True)
         s = source_points.shape[0]
-        _check_float(source_feats, "source_feats", 2, f"(S, {f})", last=f)
+        _check_tensor(source_feats, "source_feats", 2, f"(S, {f})", last=f, floating=True)
         _check_rows(source_feats, "source_feats", s, f"(S, {f})", "source_points")
-        _check_float(target_points, "target_points", 2, "(T, 3)", last=3)
+        _check_tensor(target_points, "target_points", 2, "(T, 3)", last=3, floating=True)
         t = target_points.shape[0]
-        _check_float(target_feats, "target_feats", 2, f"(T, {f})", last=f)
+        _check_tensor(target_feats, "target_feats", 2, f"(T, {f})", last=f, floating=True)
         _check_rows(target_feats, "target_feats", t, f"(T, {f})", "target_points")
         idx = _check_index(neighbor_indices, "neighbor_indices", (s, self.k), f"(S, k) = ({s}, {self.k})", t)
 

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..validation import check_bool, check_option, check_same_device
+from ._common import _check_tensor, _np
 
 __all__ = ["selective_scan", "selective_scan_ref", "scan_flops", "scan_backward_flops", "BACKENDS"]
 
@@ -58,22 +59,13 @@ def scan_backward_flops(batch: int, dim: int, length: int, d_state: int) -> int:
 # --------------------------------------------------------------------------------------------- validation
 
 
-def _check_tensor(x, name):
-    if not isinstance(x, Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}; wrap it with torch.as_tensor")
-    if x.is_complex():
-        raise TypeError(f"{name} must be real; complex selective scans are not supported")
-    if not x.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {x.dtype}; cast it with .float()")
-
-
 def _validate(u, delta, A, B, C, D, z, delta_bias):
     """Check shapes, dtypes and devices; return (batch, dim, length, d_state, kind of B, kind of C)."""
     for name, x in (("u", u), ("delta", delta), ("A", A), ("B", B), ("C", C)):
-        _check_tensor(x, name)
+        _check_tensor(x, name, floating=True)
     for name, x in (("D", D), ("z", z), ("delta_bias", delta_bias)):
         if x is not None:
-            _check_tensor(x, name)
+            _check_tensor(x, name, floating=True)
     check_same_device(u=u, delta=delta, A=A, B=B, C=C, D=D, z=z, delta_bias=delta_bias)
     if u.ndim != 3:
         raise ValueError(f"u must have shape (batch, dim, length), got {tuple(u.shape)}")
@@ -191,10 +183,6 @@ def selective_scan_ref(
 
 
 # -------------------------------------------------------------------------------------------------- numba
-
-
-def _np(x: Tensor) -> np.ndarray:
-    return x.detach().contiguous().numpy()
 
 
 def _kernel_inputs(u, delta, A, B, C, D, z, delta_bias):

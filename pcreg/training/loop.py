@@ -10,6 +10,10 @@ Under ``torchrun`` (``torch.distributed`` initialised, world size > 1) the model
 :class:`torch.nn.parallel.DistributedDataParallel` (gloo on CPU, nccl on GPUs): rank ``r`` takes every
 ``world``-th pair of the epoch's order, gradients are averaged by DDP, rank 0 validates and writes the
 checkpoints.
+
+Throughput (``benchmarks/bench_training.py``): by default a run uses one torch and one numba thread
+(``num_threads=1``) and prepares the next pair in a background thread while the current step trains
+(``prefetch=True``); neither changes a result (see :class:`Trainer`).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from torch import Tensor, nn
 from ..losses import LOSS_TERMS, LossConfig, MTPCRLoss
 from ..metrics import rotation_error, translation_error
 from ..validation import check_bool
+from ._prefetch import StepPrefetcher, prefetch_supported, thread_limit
 from .checkpoint import load_checkpoint, save_checkpoint
 from .recipe import TrainingRecipe
 
@@ -94,6 +99,10 @@ def _distributed() -> tuple[int, int]:
     return 0, 1
 
 
+_DEFAULT_THREADS = 1
+"""Default ``num_threads`` of :class:`Trainer` (see its docstring for the measurements behind it)."""
+
+
 def _seed(*parts: int) -> int:
     return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, dtype=np.uint64)[0] >> 1)
 
@@ -114,6 +123,23 @@ class Trainer:
         random_state: integer seed of the data order and of every step.
         verbose: 0 silent, 1 progress bars.
         on_epoch_end: optional callback ``f(trainer, record)`` after each epoch (rank 0).
+        prefetch: prepare the next step in a background thread while the current one trains (default True):
+            fetch its pair from ``train``, :meth:`~pcreg.models.MTPCR.preprocess` it (voxelization, the
+            pyramid's numba neighbour searches, which release the GIL) with the step's seed, and build its
+            teacher-forcing mask. What is prepared depends only on the epoch's order, the position and the
+            step's seed, never on the weights, so the results are exactly those of ``prefetch=False``. It
+            runs one step ahead and never into the next epoch (``set_epoch``); the first step of an epoch
+            and the first after a resume are prepared in the loop's thread, and a step prefetched past a
+            stop (``max_time``, an error, a kill) is dropped and prepared again on resume, from the same
+            inputs. Only that thread reads ``train`` during an epoch: a dataset whose items draw from
+            torch's global generator (pcreg's draw from their own numpy generators) needs ``prefetch=False``.
+        num_threads: torch intra-op threads and numba threads while :meth:`fit` runs (restored afterwards;
+            the prefetching thread uses as many numba threads); None leaves the process's settings as they
+            are. Default 1: on the 2-core benchmark machine one thread trained the cpu-small network faster
+            than two, idle or beside another job (``docs/benchmarks/throughput.md``), and one thread makes
+            a run's result independent of the machine's core count (torch's reductions round differently
+            with other thread counts). To train on more cores, run DDP ranks of one thread each
+            (``torchrun --nproc_per_node=N``): N pairs per step, a batch of N.
 
     Attributes:
         recipe: the :class:`~pcreg.training.TrainingRecipe` in use.
@@ -158,6 +184,8 @@ class Trainer:
         random_state: int = 0,
         verbose: int = 1,
         on_epoch_end: Callable[[Trainer, dict[str, float]], None] | None = None,
+        prefetch: bool = True,
+        num_threads: int | None = _DEFAULT_THREADS,
     ) -> None:
         from ..validation import check_scalar
 
@@ -173,6 +201,8 @@ class Trainer:
         self.random_state = check_scalar(random_state, "random_state", kind=int, min=0)
         self.verbose = verbose
         self.on_epoch_end = on_epoch_end
+        self.prefetch = check_bool(prefetch, "prefetch")
+        self.num_threads = check_scalar(num_threads, "num_threads", kind=int, min=1, allow_none=True)
         r = self.recipe
         loss = dataclasses.replace(LossConfig.preset(r.loss), use_overlap_head=self.config.coarse.use_overlap_head)
         self.criterion = MTPCRLoss(loss)
@@ -232,9 +262,14 @@ class Trainer:
         T = torch.as_tensor(pair.T_target_source, dtype=torch.float32, device=inputs.target_nodes.device)
         return inputs, T
 
-    def _step(self, net: nn.Module, train: Sequence[Any], order: np.ndarray, pos: int, teacher: bool) -> dict[str, float]:
-        st = self.state
-        step_seed = _seed(self.random_state, st.global_step)
+    def _prepare_step(self, train: Sequence[Any], order: np.ndarray, pos: int, global_step: int,
+                      teacher: bool) -> tuple[Any, Tensor, Tensor | None]:
+        """The inputs, pose and teacher mask of the step ``global_step`` at ``pos`` of the epoch's ``order``.
+
+        A function of its arguments and the data only (never of the weights): the prefetcher computes it
+        ahead in its thread and gets what the step would compute itself.
+        """
+        step_seed = _seed(self.random_state, global_step)
         last_error: Exception | None = None
         for skip in range(_MAX_SKIPS):  # a pair too small for the network: take the next one (all ranks agree)
             index = int(order[(pos + skip) % len(order)])
@@ -253,6 +288,15 @@ class Trainer:
                              f"{last_error}); check the data scale against voxel_size={self.config.voxel_size}")
         mask = self.model.teacher_mask(inputs, T, sigma_r=self.criterion.config.sigma_r,
                                        threshold=self.recipe.overlap_threshold) if teacher else None
+        return inputs, T, mask
+
+    def _step(self, net: nn.Module, train: Sequence[Any], order: np.ndarray, pos: int, teacher: bool,
+              prepared: tuple[Any, Tensor, Tensor | None] | None = None) -> dict[str, float]:
+        st = self.state
+        step_seed = _seed(self.random_state, st.global_step)
+        if prepared is None:
+            prepared = self._prepare_step(train, order, pos, st.global_step, teacher)
+        inputs, T, mask = prepared
         self.model.train()
         device = inputs.target_nodes.device
         with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
@@ -342,6 +386,16 @@ class Trainer:
             from torch.nn.parallel import DistributedDataParallel
 
             net = DistributedDataParallel(net, find_unused_parameters=True)
+        with thread_limit(self.num_threads):
+            prefetcher = StepPrefetcher(numba_threads=self.num_threads) if self.prefetch else None
+            try:
+                return self._fit(net, train, validation, rank, world, prefetcher)
+            finally:
+                if prefetcher is not None:
+                    prefetcher.close()
+
+    def _fit(self, net: nn.Module, train: Sequence[Any], validation: Sequence[Any] | None, rank: int, world: int,
+             prefetcher: StepPrefetcher | None) -> list[dict[str, float]]:
         start = time.perf_counter()
         st = self.state
         while st.epoch < self.recipe.epochs:
@@ -363,7 +417,16 @@ class Trainer:
                            unit="pair", leave=False)
             while st.position < len(mine):
                 t_step = time.perf_counter()
-                terms = self._step(net, train, mine, st.position, teacher)
+                prepared = None
+                if prefetcher is not None:
+                    # the inputs of this step (prefetched during the previous one, or prepared now), then the next
+                    # step's in the background: both are functions of (epoch order, position, step) only
+                    prepared = prefetcher.take((st.epoch, st.position, st.global_step), self._prepare_step,
+                                               train, mine, st.position, st.global_step, teacher)
+                    if st.position + 1 < len(mine) and prefetch_supported():  # never into the next epoch
+                        prefetcher.submit((st.epoch, st.position + 1, st.global_step + 1), self._prepare_step,
+                                          train, mine, st.position + 1, st.global_step + 1, teacher)
+                terms = self._step(net, train, mine, st.position, teacher, prepared)
                 st.position += 1
                 st.global_step += 1
                 for k, v in terms.items():

@@ -27,6 +27,7 @@ from pcreg.nn.attention import (
     select_spots,
     sinusoidal_embedding,
     spot_attention,
+    spot_neighborhoods,
 )
 
 D64 = torch.float64
@@ -514,3 +515,104 @@ def test_select_seeds_below_matches_cast_seeding(n, threshold):
     assert idx.shape == (1, min(48, n))
     assert idx[~pad].tolist() == ref[0].tolist()  # same seeds, same order (by decreasing confidence)
     assert int((~pad).sum()) == ref.shape[1]  # fewer candidates: exactly those; none: no seed
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the fused spot-attention kernels and the spot neighbourhoods
+
+
+def _spot_case(dtype=torch.float32, n=40, m=30, s=9, h=2, d=4, e=3, seed=0):
+    q = _randn(2, h, n, d, seed=seed, dtype=dtype, requires_grad=True)
+    k = _randn(2, m, h * d, seed=seed + 1, dtype=dtype, requires_grad=True)
+    v = _randn(2, m, h * e, seed=seed + 2, dtype=dtype, requires_grad=True)
+    idx = torch.randint(0, m, (2, n, s), generator=_gen(seed + 3))
+    pad = torch.rand(2, n, s, generator=_gen(seed + 4)) < 0.3
+    pad[0, 3] = True  # a query with no key at all
+    return q, k, v, idx, pad
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, D64])
+def test_spot_attention_numba_equals_torch_with_gradients(dtype):
+    q, k, v, idx, pad = _spot_case(dtype)
+    weights = torch.arange(idx.shape[2], dtype=dtype)
+    res = {}
+    for backend in ("torch", "numba"):
+        out, w = spot_attention(q, k, v, idx, padding_mask=pad, backend=backend)
+        grads = torch.autograd.grad(out.square().sum() + (w * weights).sum(), (q, k, v))
+        res[backend] = (out, w, *grads)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    for a, b in zip(res["torch"], res["numba"]):
+        torch.testing.assert_close(a, b, rtol=tol, atol=tol)
+    assert res["numba"][0][0, :, 3].abs().max() == 0 and res["numba"][1][0, :, 3].abs().max() == 0
+    assert res["numba"][0].dtype == dtype
+
+
+def test_spot_attention_numba_gradcheck():
+    q, k, v, idx, pad = _spot_case(D64, n=6, m=7, s=4)
+    assert gradcheck(lambda a, b, c: spot_attention(a, b, c, idx, padding_mask=pad, backend="numba"), (q, k, v))
+
+
+def test_spot_attention_numba_does_not_depend_on_the_thread_count():
+    import numba
+
+    q, k, v, idx, pad = _spot_case(n=200, m=150, s=20, h=4)
+    results = []
+    for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+        old = numba.get_num_threads()
+        numba.set_num_threads(threads)
+        try:
+            out, w = spot_attention(q, k, v, idx, padding_mask=pad, backend="numba")
+            results.append((out, w, *torch.autograd.grad(out.sum(), (q, k, v))))
+        finally:
+            numba.set_num_threads(old)
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
+
+
+def test_spot_attention_backends_choice_and_errors():
+    q, k, v, idx, pad = _spot_case()
+    with pytest.raises(ValueError, match="backend must be one of"):
+        spot_attention(q, k, v, idx, backend="cuda")
+    with pytest.raises(ValueError, match="backend='numba' needs .* no active dropout"):
+        spot_attention(q, k, v, idx, dropout_p=0.1, training=True, backend="numba")
+    with pytest.raises(ValueError, match="backend='numba' needs float32/float64"):
+        spot_attention(q.half(), k.half(), v.half(), idx, backend="numba")
+    # auto with active dropout takes the torch path (dropout applied, seeded)
+    torch.manual_seed(0)
+    a, _ = spot_attention(q, k, v, idx, dropout_p=0.5, training=True)
+    torch.manual_seed(0)
+    b, _ = spot_attention(q, k, v, idx, dropout_p=0.5, training=True, backend="torch")
+    assert torch.equal(a, b)
+
+
+def test_spot_neighborhoods_and_select_spots_reuse():
+    ref, src = _randn(1, 30, 3), _randn(1, 70, 3, seed=1)
+    dr, ds = torch.cdist(ref, ref) ** 2, torch.cdist(src, src) ** 2
+    conf, matches = torch.rand(1, 30, generator=_gen(2)), torch.randint(0, 70, (1, 30), generator=_gen(3))
+    near_r, near_s = spot_neighborhoods(dr, k=5, spot_k=4), spot_neighborhoods(ds, k=5, spot_k=4)
+    assert near_r[0].shape == (1, 30, 5) and near_s[1].shape == (1, 70, 4)
+    assert not (near_r[0] == torch.arange(30).view(1, 30, 1)).any()  # self excluded on the ref side
+    assert torch.equal(near_s[1][..., 0], torch.arange(70)[None])  # self first on the src side
+    a = select_spots(conf, matches, dr, ds, k=5, spots=2, spot_k=4)
+    b = select_spots(conf, matches, dr, ds, k=5, spots=2, spot_k=4, neighbors=(near_r[0], near_s[1]))
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    # spots in increasing index order, distinct, then padding
+    for i in range(30):
+        kept = a[0][0, i][~a[1][0, i]]
+        assert torch.equal(kept, kept.unique()) and not a[1][0, i, : len(kept)].any()
+    with pytest.raises(ValueError, match="neighbors must be spot_neighborhoods"):
+        select_spots(conf, matches, dr, ds, k=5, spots=2, spot_k=4, neighbors=(near_s[1], near_r[0]))
+    with pytest.raises(ValueError, match="dist must have shape"):
+        spot_neighborhoods(dr[:, :5])
+
+
+def test_select_spots_fewer_src_nodes_than_slots():
+    """With M below (spots + 1) * spot_k every src node may be a spot: S = M slots, by index, then padding."""
+    ref, src = _randn(1, 12, 3), _randn(1, 8, 3, seed=1)
+    dr, ds = torch.cdist(ref, ref), torch.cdist(src, src)
+    conf, matches = torch.rand(1, 12, generator=_gen(2)), torch.randint(0, 8, (1, 12), generator=_gen(3))
+    idx, pad = select_spots(conf, matches, dr, ds, k=4, spots=2, spot_k=3)
+    assert idx.shape == (1, 12, 8)
+    for i in range(12):
+        kept = idx[0, i][~pad[0, i]]
+        assert torch.equal(kept, kept.unique()) and not pad[0, i, : len(kept)].any() and pad[0, i, len(kept):].all()

@@ -608,3 +608,21 @@ def test_network_bad_options():
         KPConvFPN(**{**base, "decoder_norm": True, "output_dim": 20})
     with pytest.raises(TypeError, match="bias must be True or False"):
         ResidualBlock(8, 16, radius=0.3, sigma=0.2, group_norm=4, bias="no")
+
+
+@pytest.mark.parametrize("sizes", [[37], [20, 20, 20], [9, 0, 14], [3, 5] * 6])
+def test_packed_group_norm_paths_equal_group_norm_per_cloud(sizes):
+    """One size, a few clouds and many clouds take different paths; each equals nn.GroupNorm per cloud."""
+    g = torch.Generator().manual_seed(0)
+    norm = PackedGroupNorm(4, 8)
+    with torch.no_grad():
+        norm.weight.uniform_(0.5, 1.5, generator=g)
+        norm.bias.uniform_(-1, 1, generator=g)
+    x = torch.randn(sum(sizes), 8, generator=g, dtype=torch.float64, requires_grad=True)
+    norm = norm.double()
+    y = norm(x, torch.tensor(sizes))
+    ref = torch.cat([torch.nn.functional.group_norm(part.T[None], 4, norm.weight, norm.bias, 1e-5)[0].T
+                     for part in x.split(sizes)])
+    torch.testing.assert_close(y, ref)
+    gy, gr = (torch.autograd.grad((t * torch.arange(8.0, dtype=t.dtype)).sum(), x)[0] for t in (y, ref))
+    torch.testing.assert_close(gy, gr)

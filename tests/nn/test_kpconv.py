@@ -1,4 +1,5 @@
-"""Rigid KPConv: kernel-point data, a plain-loop reference, gradients, invariances, bad inputs."""
+"""Rigid KPConv: kernel-point data, a plain-loop reference, gradients, invariances, bad inputs, and the numba
+backend against the torch one (values, gradients, gradcheck, thread-count independence, errors)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from pcreg.nn.kpconv import KPConv, kernel_point_conv, load_kernel_points, random_kernel_points
+from pcreg.nn.kpconv import KPConv, kernel_influence, kernel_point_conv, load_kernel_points, random_kernel_points
 from pcreg.ops import radius_neighbors
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -406,3 +407,231 @@ def test_bad_functional_options():
                          distance=None)
     with pytest.raises(TypeError, match="bias must be True or False"):
         KPConv(2, 3, radius=0.3, sigma=0.2, bias=1)
+
+
+# ---------------------------------------------------------------------------------------------- numba backend
+
+# numba vs torch: float32 sums in another order, so within a few float32 ulps of the magnitude
+F32_TOL = dict(rtol=1e-5, atol=1e-5)
+F64_TOL = dict(rtol=1e-10, atol=1e-12)
+
+
+def _numba_case(nq=60, ns=80, k=14, c_in=5, c_out=4, seed=30, dtype=torch.float64, radius=0.3):
+    """Queries among the supports' region, padded neighbourhoods (a few rows fully padded, one slot with padding
+    before a valid index), mixed-sign features."""
+    g = torch.Generator().manual_seed(seed)
+    sup = torch.rand(ns, 3, generator=g, dtype=dtype)
+    qry = torch.rand(nq, 3, generator=g, dtype=dtype)
+    nbrs = radius_neighbors(qry, sup, radius, k)
+    nbrs[:3] = ns  # empty neighbourhoods
+    if nbrs.shape[1] > 1:
+        row = int((nbrs[3:] < ns).sum(1).argmax()) + 3
+        nbrs[row, 0], nbrs[row, -1] = ns, nbrs[row, 0].clone()  # padding not only at the end
+    kp = torch.from_numpy(load_kernel_points(15, radius)).to(dtype)
+    f = _mixed_sign_features(ns, c_in, seed + 1).to(dtype)
+    w = torch.randn(15, c_in, c_out, generator=g, dtype=dtype)
+    return f, qry, sup, nbrs, kp, w, 0.8 * radius
+
+
+def _conv_and_grads(case, backend, influence_grad=False, **kw):
+    f, q, s, nbrs, kp, w, sigma = case
+    f = f.clone().requires_grad_(True)
+    w = w.clone().requires_grad_(True)
+    leaves = [f, w]
+    if influence_grad:
+        inf = kernel_influence(q, s, nbrs, kp, sigma).clone().requires_grad_(True)
+        kw["influence"] = inf
+        leaves.append(inf)
+    out = kernel_point_conv(f, q, s, nbrs, kp, w, sigma, backend=backend, **kw)
+    g = torch.randn(out.shape, generator=torch.Generator().manual_seed(99), dtype=out.dtype)
+    return (out, *torch.autograd.grad(out, leaves, g))
+
+
+
+@pytest.mark.parametrize("neighbor_count", ["valid", "positive"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("c_in", [1, 5, 37])
+def test_numba_matches_torch_forward_and_gradients(neighbor_count, dtype, c_in):
+    case = _numba_case(c_in=c_in, dtype=dtype)
+    tol = F64_TOL if dtype == torch.float64 else F32_TOL
+    ref = _conv_and_grads(case, "torch", neighbor_count=neighbor_count)
+    got = _conv_and_grads(case, "numba", neighbor_count=neighbor_count)
+    for a, b in zip(got, ref):
+        assert a.dtype == dtype
+        scale = float(b.detach().abs().max())
+        torch.testing.assert_close(a / scale, b / scale, **tol)
+    assert torch.equal(got[0][:3], torch.zeros_like(got[0][:3]))  # empty neighbourhoods give 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_numba_with_influence_passed_in_and_its_gradient(dtype):
+    case = _numba_case(dtype=dtype, c_out=6)
+    tol = F64_TOL if dtype == torch.float64 else F32_TOL
+    ref = _conv_and_grads(case, "torch", influence_grad=True, neighbor_count="positive")
+    got = _conv_and_grads(case, "numba", influence_grad=True, neighbor_count="positive")
+    for a, b in zip(got, ref):
+        scale = float(b.detach().abs().max())
+        torch.testing.assert_close(a / scale, b / scale, **tol)
+    nbrs = case[3]
+    assert torch.equal(got[3][nbrs == case[2].shape[0]], torch.zeros_like(got[3][nbrs == case[2].shape[0]]))
+
+
+def test_numba_matches_loop_reference_and_auto_uses_it():
+    f, q, s, nbrs, kp, w, sigma = _numba_case(nq=10, ns=30, c_in=3, c_out=2)
+    ref = _reference(f, q, s, nbrs, kp, w, sigma)
+    torch.testing.assert_close(kernel_point_conv(f, q, s, nbrs, kp, w, sigma, backend="numba"), ref)
+    auto = kernel_point_conv(f, q, s, nbrs, kp, w, sigma)
+    assert torch.equal(auto, kernel_point_conv(f, q, s, nbrs, kp, w, sigma, backend="numba"))
+    conv = KPConv(3, 2, radius=0.3, sigma=sigma, backend="numba").double()
+    with torch.no_grad():
+        conv.weights.copy_(w)
+    assert torch.equal(conv(f, q, s, nbrs), kernel_point_conv(f, q, s, nbrs, conv.kernel_points, w, sigma,
+                                                              backend="numba"))
+    assert "backend='numba'" in repr(conv) and "backend" not in repr(KPConv(3, 2, radius=0.3, sigma=0.2))
+    assert list(conv.state_dict()) == ["weights", "kernel_points"]
+
+
+@pytest.mark.parametrize("distance", ["expanded", "direct"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_numba_influence_matches_torch(distance, dtype):
+    f, q, s, nbrs, kp, w, sigma = _numba_case(nq=300, ns=400, k=24, dtype=dtype)
+    ref = kernel_influence(q, s, nbrs, kp, sigma, distance=distance, backend="torch")
+    got = kernel_influence(q, s, nbrs, kp, sigma, distance=distance, backend="numba")
+    assert got.dtype == ref.dtype and got.shape == ref.shape
+    # the numba square root is correctly rounded, torch's float32 one is not: a few ulps of 1
+    torch.testing.assert_close(got, ref, rtol=0, atol=1e-12 if dtype == torch.float64 else 2e-6)
+    assert torch.equal(got[nbrs == s.shape[0]], torch.zeros_like(got[nbrs == s.shape[0]]))
+    # the conv computing its own influence with numba agrees too, in both distance modes
+    a = kernel_point_conv(f, q, s, nbrs, kp, w, sigma, distance=distance, backend="numba")
+    b = kernel_point_conv(f, q, s, nbrs, kp, w, sigma, distance=distance, backend="torch")
+    torch.testing.assert_close(a / b.abs().max(), b / b.abs().max(), **(F64_TOL if dtype == torch.float64 else F32_TOL))
+    # auto keeps "direct" (the authors' rounding) on torch
+    if distance == "direct":
+        assert torch.equal(kernel_influence(q, s, nbrs, kp, sigma, distance=distance), ref)
+    # NaN propagates as in torch; empty sizes work
+    bad = s.clone()
+    bad[int(nbrs[5, 0])] = float("nan")
+    nan_t = kernel_influence(q, bad, nbrs, kp, sigma, distance=distance, backend="torch").isnan()
+    assert nan_t.any() and torch.equal(kernel_influence(q, bad, nbrs, kp, sigma, distance=distance,
+                                                        backend="numba").isnan(), nan_t)
+    assert kernel_influence(q[:0], s, nbrs[:0], kp, sigma, backend="numba").shape == (0, nbrs.shape[1], 15)
+
+
+def test_numba_mixed_dtypes_and_int32_neighbours():
+    f, q, s, nbrs, kp, w, sigma = _numba_case(dtype=torch.float32)
+    ref = kernel_point_conv(f, q.double(), s.double(), nbrs, kp, w.double(), sigma, backend="torch")
+    got = kernel_point_conv(f, q.double(), s.double(), nbrs.int(), kp, w.double(), sigma, backend="numba")
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(got / ref.abs().max(), ref / ref.abs().max(), **F32_TOL)
+
+
+def test_numba_gradcheck_features_weights_influence():
+    f, q, s, nbrs, kp, w, sigma = _numba_case(nq=7, ns=12, k=6, c_in=3, c_out=2, radius=0.5)
+    inf = kernel_influence(q, s, nbrs, kp, sigma).requires_grad_(True)
+    f.requires_grad_(True)
+    w.requires_grad_(True)
+    for mode in ("valid", "positive"):
+        assert torch.autograd.gradcheck(
+            lambda f, w, h: kernel_point_conv(f, q, s, nbrs, kp, w, sigma, neighbor_count=mode, influence=h,
+                                              backend="numba"), (f, w, inf))
+    f1 = f.detach()[:, :1].clone().requires_grad_(True)  # the one-channel kernels
+    assert torch.autograd.gradcheck(
+        lambda f, w: kernel_point_conv(f, q, s, nbrs, kp, w, sigma, backend="numba"), (f1, w.detach()[:, :1]))
+
+
+def test_numba_gradcheck_points_through_the_torch_influence():
+    g = torch.Generator().manual_seed(16)
+    sup = torch.rand(12, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    qry = (torch.rand(5, 3, generator=g, dtype=torch.float64) * 0.8 + 0.1).requires_grad_(True)
+    nbrs = radius_neighbors(qry.detach(), sup.detach(), 0.6, 8)
+    kp = random_kernel_points(15, 0.6, generator=g).double()
+    f = torch.randn(12, 2, generator=g, dtype=torch.float64)
+    w = torch.randn(15, 2, 3, generator=g, dtype=torch.float64)
+    assert torch.autograd.gradcheck(
+        lambda s, q: kernel_point_conv(f, q, s, nbrs, kp, w, 0.5, distance="direct", backend="numba"), (sup, qry))
+
+
+def test_numba_does_not_depend_on_the_thread_count():
+    import numba
+
+    # large enough for several query blocks and several feature-gradient chunks
+    case = _numba_case(nq=4500, ns=3000, k=20, c_in=6, c_out=3, dtype=torch.float32, radius=0.08)
+    results = []
+    for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+        old = numba.get_num_threads()
+        numba.set_num_threads(threads)
+        try:
+            results.append(_conv_and_grads(case, "numba", influence_grad=True)
+                           + (kernel_influence(*case[1:5], case[6], backend="numba"),))
+        finally:
+            numba.set_num_threads(old)
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
+
+
+def test_numba_degenerate_sizes():
+    f, q, s, nbrs, kp, w, sigma = _numba_case()
+    for sl in (slice(0, 0), slice(None)):
+        a = kernel_point_conv(f, q[sl], s, nbrs[sl, :0], kp, w, sigma, backend="numba")  # K = 0: zeros
+        assert torch.equal(a, torch.zeros(q[sl].shape[0], w.shape[2], dtype=f.dtype))
+    empty = kernel_point_conv(f[:0], q, s[:0], torch.zeros(q.shape[0], 3, dtype=torch.long), kp, w, sigma,
+                              backend="numba")  # no supports
+    assert torch.equal(empty, torch.zeros(q.shape[0], w.shape[2], dtype=f.dtype))
+
+
+def test_numba_custom_ops_registration():
+    f, q, s, nbrs, kp, w, sigma = _numba_case(nq=20, ns=30, c_in=3)
+    from pcreg.nn import kpconv as mod
+
+    inf = kernel_influence(q, s, nbrs, kp, sigma).requires_grad_(True)
+    counted = torch.ones(s.shape[0], dtype=torch.bool)
+    torch.library.opcheck(mod._aggregate_op, (f.requires_grad_(True), nbrs, inf, counted))
+    torch.library.opcheck(mod._influence_op, (q, s, nbrs, kp, sigma, True))
+
+
+def test_auto_backend_choice():
+    from pcreg.nn import kpconv as mod
+
+    f, q, s, nbrs, kp, w, sigma = _numba_case()
+    assert mod._conv_backend("auto", f, w, q, s, kp, None) == "numba"
+    assert mod._conv_backend("auto", f.half(), w, q, s, kp, None) == "torch"
+    qg = q.clone().requires_grad_(True)
+    assert mod._conv_backend("auto", f, w, qg, s, kp, None) == "torch"  # gradients into the geometry
+    assert mod._conv_backend("auto", f, w, qg, s, kp, torch.zeros(1)) == "numba"  # influence given
+    with torch.no_grad():
+        assert mod._conv_backend("auto", f, w, qg, s, kp, None) == "numba"
+    assert mod._influence_backend("auto", q, s, kp, "expanded") == "numba"
+    assert mod._influence_backend("auto", q, s, kp, "direct") == "torch"
+    assert mod._influence_backend("auto", qg, s, kp, "expanded") == "torch"
+    # auto with points that require grad still gives gradients (torch path)
+    out = kernel_point_conv(f, qg, s, nbrs, kp, w, sigma)
+    out.sum().backward()
+    assert qg.grad is not None and torch.isfinite(qg.grad).all()
+
+
+@pytest.mark.parametrize(
+    ("over", "match"),
+    [
+        (dict(features=torch.ones(10, 2, dtype=torch.float16)), r"backend='numba'.*features float16.*backend='torch'"),
+        (dict(weights=torch.ones(15, 2, 3, dtype=torch.long)), r"backend='numba'.*weights.*backend='torch'"),
+        (dict(influence=torch.zeros(3, 4, 15, dtype=torch.long)), r"backend='numba'.*influence.*backend='torch'"),
+    ],
+)
+def test_numba_bad_inputs(over, match):
+    with pytest.raises(ValueError, match=match):
+        kernel_point_conv(**_args(**over), backend="numba")
+
+
+def test_bad_backend_values_and_numba_influence_errors():
+    with pytest.raises(ValueError, match="backend must be one of"):
+        kernel_point_conv(**_args(), backend="cuda")
+    with pytest.raises(ValueError, match="backend must be one of"):
+        KPConv(2, 3, radius=0.3, sigma=0.2, backend="fast")
+    a = _args()
+    geo = (a["query_points"], a["support_points"], a["neighbors"], a["kernel_points"])
+    with pytest.raises(ValueError, match="backend must be one of"):
+        kernel_influence(*geo, 0.2, backend=None)
+    with pytest.raises(ValueError, match=r"backend='numba'.*query_points.*requires grad.*backend='torch'"):
+        kernel_influence(geo[0].clone().requires_grad_(True), *geo[1:], 0.2, backend="numba")
+    with pytest.raises(ValueError, match=r"backend='numba'.*support_points float16.*backend='torch'"):
+        kernel_influence(geo[0], geo[1].half(), *geo[2:], 0.2, backend="numba")

@@ -128,6 +128,30 @@ def test_drop_path_train_and_eval():
         MambaBlock(8, drop_path=1.0)
 
 
+@pytest.mark.parametrize("layout", ["pre-norm", "post-norm"])
+def test_block_dropout_train_and_eval(layout):
+    torch.manual_seed(0)
+    block = MambaBlock(8, d_state=2, dropout=0.5, layout=layout).double()
+    x = torch.randn(4, 6, 8, dtype=torch.float64)
+    block.eval()
+    plain = block.norm(x + block.proj(block.mixer(x))) if layout == "post-norm" else x + block.mixer(block.norm(x))
+    assert torch.equal(block(x), plain)
+    block.train()
+    assert not torch.equal(block(x), plain)
+    with pytest.raises(ValueError, match="dropout"):
+        MambaBlock(8, dropout=1.0)
+
+
+def test_encoder_runs_the_blocks_forward():
+    pts, f = _cloud(20, 3), torch.randn(20, 8, dtype=torch.float64)
+    enc = _encoder(dropout=0.25)
+    called = []
+    for block in enc.blocks:
+        block.register_forward_hook(lambda module, args, out: called.append(module))
+    enc(f, pts)
+    assert called == list(enc.blocks) and all(b.dropout.p == 0.25 for b in enc.blocks)
+
+
 def _cloud(n, seed):
     g = torch.Generator().manual_seed(seed)
     return torch.rand(n, 3, generator=g, dtype=torch.float64)

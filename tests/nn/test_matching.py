@@ -648,3 +648,20 @@ def test_fine_matching_prior_radius_sq_gradcheck_and_errors():
         FineMatching(4, radius=0.15, prior_radius=0.3, prior_radius_sq=0.09)
     with pytest.raises(ValueError, match="prior_radius_sq"):
         FineMatching(4, radius=0.15, prior_radius_sq=0.0)
+
+
+def test_compatibility_kernel_equals_the_torch_formula():
+    """The fused CPU kernel behind matching_confidence against the formula of its docstring, NaN included."""
+    from pcreg.nn.matching import _compat
+
+    g = torch.Generator().manual_seed(0)
+    for dtype in (torch.float32, torch.float64):
+        a = torch.cdist(torch.rand(50, 3, generator=g), torch.rand(50, 3, generator=g)).to(dtype) ** 2
+        b = torch.cdist(torch.rand(40, 3, generator=g), torch.rand(40, 3, generator=g)).to(dtype) ** 2
+        match = torch.randint(0, 40, (50,), generator=g)
+        a[7, 3] = float("nan")
+        expected = torch.relu(1.0 - (a - b[match][:, match]).abs() / 0.15).mean(dim=1)
+        got = _compat(a, b, match, 0.15)
+        assert got.dtype == dtype and bool(torch.isnan(got[7])) and bool(torch.isnan(expected[7]))
+        torch.testing.assert_close(got, expected, equal_nan=True,
+                                   rtol=1e-6 if dtype == torch.float32 else 1e-12, atol=1e-7)
