@@ -83,9 +83,12 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> s
 
 
 def write_report(name: str, title: str, command: str, body: str) -> Path:
-    """Atomically write ``docs/benchmarks/<name>.md`` with machine, date, command and ``body``; print it."""
+    """Atomically write ``docs/benchmarks/<name>.md`` with machine, date, command and ``body``; print it.
+
+    The title is an HTML comment: the section of ``docs/benchmarks.md`` that includes the file has its heading.
+    """
     text = (
-        f"### {title}\n\n"
+        f"<!-- {title} -->\n\n"
         f"- Machine: {machine_description()}\n"
         f"- Date: {_dt.datetime.now(_dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}, revision {git_revision()}\n"
         f"- Command: `{command}`\n\n"

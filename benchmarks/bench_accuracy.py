@@ -229,10 +229,10 @@ def training_data_text(folder: Path) -> str:
             if "synthetic_seed" in d or "scan_seed" in d:
                 seeds = f", seeds {d.get('synthetic_seed', '?')}/{d.get('scan_seed', '?')}"
             jitter = f", scale jitter {d['scale_jitter']}" if d.get("scale_jitter") else ""
-            parts.append(f"phase {k}: {d.get('synthetic', '?')} SyntheticScenes + {d.get('scan', '?')} ScanPairs "
+            parts.append(f"stage {k}: {d.get('synthetic', '?')} SyntheticScenes + {d.get('scan', '?')} ScanPairs "
                          f"pairs per epoch{pool}{seeds}, {rot}{jitter}")
         scans = training_scans(folder)
-        return (f"{len(phases)} training phase(s), {steps} steps ({'; '.join(parts)}); real scans: "
+        return (f"{len(phases)} training stage(s), {steps} steps ({'; '.join(parts)}); real scans: "
                 f"{', '.join(scans) if scans else 'none'}")
     readme = folder / "README.md"
     if readme.is_file():
@@ -421,7 +421,7 @@ def report(groups, rows, *, command: str, max_rotation: float, weights: str, sca
         else:
             from _common import git_revision, machine_description
 
-            write_text_atomic(out, f"### {title}\n\n- Machine: {machine_description()}\n- Revision "
+            write_text_atomic(out, f"<!-- {title} -->\n\n- Machine: {machine_description()}\n- Revision "
                                    f"{git_revision()}\n- Command: `{command}`\n\n{body.rstrip()}\n")
     return body
 

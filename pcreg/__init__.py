@@ -20,10 +20,10 @@ _SUBMODULES = frozenset(
     {"data", "exceptions", "features", "geometry", "io", "losses", "metrics", "models", "nn", "ops", "registration",
      "serialization", "solvers", "training", "validation", "viz"}
 )
-# Estimators and their result, re-exported from pcreg.registration.
+# Estimators, their result, loading and evaluation, re-exported from pcreg.registration.
 _ESTIMATORS = frozenset(
     {"BaseRegistrator", "FPFHRansacRegistrator", "ICPRegistrator", "MTPCRRegistrator", "RegistrationPipeline",
-     "RegistrationResult", "load"}
+     "RegistrationResult", "VotingRegistrator", "evaluate", "load"}
 )
 
 __all__ = ["__version__", *sorted(_ESTIMATORS), *sorted(_SUBMODULES)]

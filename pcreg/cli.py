@@ -5,7 +5,7 @@ as failed (``converged=False``) exits with 1 after printing its result.
 
 Data specs of ``evaluate --data`` and ``train --data`` (see :data:`DATA_SPECS`): ``lidar``,
 ``synthetic:N[:seed]``, ``scans:N:path1,path2,...``, ``3dmatch:ROOT[:benchmark]``, ``kitti:ROOT[:split]``,
-``eth:ROOT``.
+``eth:ROOT``, ``pairs:DIR`` / ``pairs:MANIFEST.csv``.
 """
 
 from __future__ import annotations
@@ -15,39 +15,41 @@ import os
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 
 from ._version import __version__
+from .exceptions import describe_error, error_message
 
-__all__ = ["main", "METHODS", "LEARNED_METHODS", "DATA_SPECS", "build_parser", "load_data"]
+__all__ = ["main", "METHODS", "Method", "DATA_SPECS", "TRANSFORM_COLUMNS", "build_parser", "build_registrator",
+           "load_data"]
 
 
-def _fpfh_ransac(voxel_size: float, seed: int):
+DEFAULT_VOXEL_SIZE = 0.05
+"""Voxel size of the classical methods when ``--voxel-size`` is not given."""
+
+
+def _classical_voxel(voxel_size: float | None) -> float:
+    return DEFAULT_VOXEL_SIZE if voxel_size is None else voxel_size
+
+
+def _fpfh_ransac(voxel_size: float | None, seed: int, weights: str | None = None):
     from .registration.classical import FPFHRansacRegistrator
 
-    return FPFHRansacRegistrator(voxel_size=voxel_size, random_state=seed)
+    return FPFHRansacRegistrator(voxel_size=_classical_voxel(voxel_size), random_state=seed)
 
 
-def _fpfh_ransac_open3d(voxel_size: float, seed: int):
+def _fpfh_ransac_open3d(voxel_size: float | None, seed: int, weights: str | None = None):
     from .registration.classical import FPFHRansacRegistrator
 
-    return FPFHRansacRegistrator(voxel_size=voxel_size, engine="open3d", random_state=seed)
+    return FPFHRansacRegistrator(voxel_size=_classical_voxel(voxel_size), engine="open3d", random_state=seed)
 
 
-def _icp(voxel_size: float, seed: int):
+def _icp(voxel_size: float | None, seed: int, weights: str | None = None):
     from .registration import ICPRegistrator
 
-    return ICPRegistrator(voxel_size=voxel_size)
-
-
-METHODS: dict[str, tuple[Callable[[float, int], object], str]] = {
-    "fpfh-ransac": (_fpfh_ransac, "global: FPFH features, pcreg's RANSAC, point-to-plane ICP refinement"),
-    "fpfh-ransac-open3d": (_fpfh_ransac_open3d, "the same pipeline with Open3D's RANSAC and ICP"),
-    "icp": (_icp, "local: point-to-plane ICP from --init (identity by default)"),
-}
-"""Registration methods of ``pcreg register --method``: name -> (factory(voxel_size, seed), description)."""
+    return ICPRegistrator(voxel_size=_classical_voxel(voxel_size))
 
 
 def _load_mtpcr(voxel_size: float | None, seed: int, weights: str | None):
@@ -106,15 +108,45 @@ def _mtpcr_vote(voxel_size: float | None, seed: int, weights: str | None = None)
     return VotingRegistrator(*_mtpcr_and_icp(voxel_size, seed, weights))
 
 
-LEARNED_METHODS: dict[str, tuple[Callable[..., object], str]] = {
-    "mtpcr": (_mtpcr, "learned: MT-PCR with the shipped cpu-small weights, or --weights FOLDER"),
-    "mtpcr-icp": (_mtpcr_icp, "MT-PCR followed by point-to-plane ICP (a RegistrationPipeline)"),
-    "mtpcr-vote": (_mtpcr_vote, "MT-PCR + ICP from 8 turned starts, the pose most agree on (VotingRegistrator)"),
-}
-"""Extra methods of ``pcreg evaluate --method``: name -> (factory(voxel_size, seed, weights), description)."""
+class Method(NamedTuple):
+    """One registration method of the command line (an entry of :data:`METHODS`)."""
 
-DEFAULT_VOXEL_SIZE = 0.05
-"""Voxel size of the classical methods when ``--voxel-size`` is not given (as ``pcreg register``)."""
+    factory: Callable[[float | None, int, str | None], object]
+    """``factory(voxel_size, seed, weights)`` -> a Registrator; ``voxel_size=None``: the method's default."""
+    description: str
+    learned: bool
+    """Whether ``--weights`` applies (the MT-PCR methods)."""
+
+
+METHODS: dict[str, Method] = {
+    "fpfh-ransac": Method(_fpfh_ransac, "global: FPFH features, pcreg's RANSAC, point-to-plane ICP refinement",
+                          False),
+    "fpfh-ransac-open3d": Method(_fpfh_ransac_open3d, "the same pipeline with Open3D's RANSAC and ICP", False),
+    "icp": Method(_icp, "local: point-to-plane ICP from --init (identity by default)", False),
+    "mtpcr": Method(_mtpcr, "learned: MT-PCR with the shipped cpu-small weights, or --weights FOLDER", True),
+    "mtpcr-icp": Method(_mtpcr_icp, "MT-PCR followed by point-to-plane ICP (a RegistrationPipeline)", True),
+    "mtpcr-vote": Method(_mtpcr_vote, "MT-PCR + ICP from 8 turned starts, the pose most agree on "
+                                      "(VotingRegistrator)", True),
+}
+"""Registration methods of ``pcreg register`` and ``pcreg evaluate`` (``--method``): name -> :class:`Method`.
+
+The classical methods default to ``voxel_size`` :data:`DEFAULT_VOXEL_SIZE`; the learned ones to the model's own.
+"""
+
+
+def build_registrator(method: str, voxel_size: float | None = None, seed: int = 0, weights: str | None = None):
+    """The Registrator of the command line's ``--method`` (with ``--voxel-size``, ``--seed``, ``--weights``)."""
+    if method not in METHODS:
+        raise _Failure(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    entry = METHODS[method]
+    if weights is not None and not entry.learned:
+        learned = ", ".join(k for k, m in METHODS.items() if m.learned)
+        raise _Failure(f"--weights is for the learned methods ({learned}), not {method!r}")
+    return entry.factory(voxel_size, seed, weights)
+
+
+def _methods_epilog() -> str:
+    return "methods:\n" + "\n".join(f"  {k:20s} {m.description}" for k, m in METHODS.items())
 
 
 class _Failure(Exception):
@@ -125,10 +157,73 @@ def _format_matrix(T: np.ndarray) -> str:
     return "\n".join(" ".join(f"{v: .9f}" for v in row) for row in T)
 
 
+TRANSFORM_COLUMNS = ("name", "source", "target", *(f"t{i}{j}" for i in range(4) for j in range(4)), "fitness",
+                     "inlier_rmse", "converged", "seconds", "voxel_size", "error")
+"""Columns of the CSV that ``pcreg register --pairs`` writes: one row per pair, ``t00..t33`` the estimated
+``T_target_source`` row by row (empty, with ``error`` set, for a pair that could not be registered)."""
+
+
+def _register_pairs(args: argparse.Namespace) -> int:
+    """``pcreg register --pairs MANIFEST -o transforms.csv``: every pair in turn; a failed pair is a row with
+    its error and the run goes on; the CSV is written at the end, atomically."""
+    import csv
+    import io as _io
+    import time
+
+    from .data import PairFiles
+    from .io import _atomic_write
+
+    for flag, value in (("SOURCE/TARGET", args.source or args.target), ("--init", args.init), ("--png", args.png)):
+        if value:
+            raise _Failure(f"{flag} cannot be combined with --pairs (each row of the manifest names its clouds)")
+    if not args.output:
+        raise _Failure("--pairs needs -o/--output: the CSV of the estimated transforms, one row per pair")
+    try:
+        pairs = PairFiles(args.pairs, require_pose=False)
+    except (FileNotFoundError, ValueError) as exc:
+        raise _Failure(f"--pairs {args.pairs}: {error_message(exc)}") from None
+    registrators: dict[float | None, Any] = {}
+    rows, failed = [], 0
+    from tqdm.auto import tqdm
+
+    for i in tqdm(range(len(pairs)), desc=f"register --method {args.method}", unit="pair", disable=args.quiet):
+        source_path, target_path, _ = pairs.files[i]
+        voxel = pairs.voxel_sizes[i] if pairs.voxel_sizes[i] is not None else args.voxel_size
+        row: dict[str, Any] = {"name": pairs.names[i], "source": str(source_path), "target": str(target_path),
+                               "voxel_size": "" if voxel is None else voxel}
+        t0 = time.perf_counter()
+        try:
+            if voxel not in registrators:
+                registrators[voxel] = build_registrator(args.method, voxel, args.seed, args.weights)
+            pair = pairs[i]
+            result = registrators[voxel].register(pair.source, pair.target)
+            row.update({f"t{a}{b}": repr(float(result.transformation[a, b])) for a in range(4) for b in range(4)})
+            row.update(fitness=result.fitness, inlier_rmse=result.inlier_rmse, converged=result.converged,
+                       error="")
+        except _Failure:
+            raise  # the method itself cannot be built (e.g. --weights): nothing to register
+        except Exception as exc:  # this pair only: record it and go on
+            failed += 1
+            row.update(error=describe_error(exc), converged=False)
+        row["seconds"] = f"{time.perf_counter() - t0:.3f}"
+        rows.append(row)
+    text = _io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=TRANSFORM_COLUMNS, restval="", lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    _atomic_write(args.output, lambda fh: fh.write(text.getvalue().encode()), name="--output")
+    print(f"registered {len(rows) - failed} of {len(rows)} pairs ({failed} failed); wrote {args.output}")
+    return 0 if failed == 0 else 1
+
+
 def _register(args: argparse.Namespace) -> int:
     from .io import read_points, read_transform, write_transform
 
-    factory, _ = METHODS[args.method]
+    if args.pairs:
+        return _register_pairs(args)
+    if not (args.source and args.target):
+        raise _Failure("give SOURCE and TARGET clouds, or --pairs MANIFEST.csv")
+    registrator = build_registrator(args.method, args.voxel_size, args.seed, args.weights)
     source = read_points(args.source)
     target = read_points(args.target)
     init = None
@@ -137,7 +232,6 @@ def _register(args: argparse.Namespace) -> int:
             init = read_transform(args.init)
         except ValueError as exc:
             raise _Failure(f"--init {args.init}: {exc}") from None
-    registrator = factory(args.voxel_size, args.seed)
     result = registrator.register(source, target, init=init)
     print(_format_matrix(result.transformation))
     print(f"fitness {result.fitness:.4f}  inlier_rmse {result.inlier_rmse:.4g}  converged {result.converged}")
@@ -192,6 +286,8 @@ DATA_SPECS: dict[str, str] = {
     "3dmatch:ROOT[:benchmark]": "ThreeDMatchPairs (benchmark 3DMatch or 3DLoMatch, default 3DMatch)",
     "kitti:ROOT[:split]": "KITTIPairs (split train, val or test; default test for evaluate, train for train)",
     "eth:ROOT": "ETHPairs (the four ETH test scenes)",
+    "pairs:DIR|MANIFEST.csv": "your pairs (PairFiles): a folder of .npz files (source, target, T_target_source"
+                              "[, voxel_size]) or a CSV of source,target,T_target_source[,voxel_size] paths",
 }
 """The ``--data`` specs of ``pcreg evaluate`` and ``pcreg train``: spec -> description."""
 
@@ -259,6 +355,15 @@ def _one_spec(spec: str, *, seed: int, voxel_size: float | None, kitti_split: st
         clouds = [read_points(f) for f in files]
         return ScanPairs(clouds, num_pairs=_spec_int(n, spec, "N"), voxel_size=voxel_size, random_state=seed,
                          names=[f.stem for f in files])
+    if kind == "pairs":
+        from .data import PairFiles
+
+        if not rest:
+            raise _Failure(f"--data {spec}: expected pairs:DIR (a folder of .npz pairs) or pairs:MANIFEST.csv")
+        try:
+            return PairFiles(rest)
+        except (FileNotFoundError, ValueError) as exc:
+            raise _Failure(f"--data {spec}: {error_message(exc)}") from None
     if kind in ("3dmatch", "kitti", "eth"):
         if not rest:
             raise _Failure(f"--data {spec}: expected {kind}:ROOT (the dataset folder)")
@@ -306,8 +411,7 @@ def load_data(specs: Sequence[str], *, seed: int = 0, voxel_size: float | None =
         except _Failure as exc:
             raise ValueError(str(exc)) from None
         except (ValueError, TypeError, OSError) as exc:
-            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise ValueError(f"--data {spec}: {first}") from None
+            raise ValueError(f"--data {spec}: {error_message(exc)}") from None
     return parts[0] if len(parts) == 1 else _ConcatPairs(parts)
 
 
@@ -325,15 +429,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             raise _Failure(f"unknown --convention {args.convention!r}; choose one of "
                            f"{', '.join(EVALUATION_CONVENTIONS)}")
         convention = EVALUATION_CONVENTIONS[args.convention]
-    if args.method in LEARNED_METHODS:
-        registrator = LEARNED_METHODS[args.method][0](args.voxel_size, args.seed, args.weights)
-    elif args.method in METHODS:
-        if args.weights:
-            raise _Failure(f"--weights is for the learned methods ({', '.join(LEARNED_METHODS)}), "
-                           f"not {args.method!r}")
-        registrator = METHODS[args.method][0](args.voxel_size or DEFAULT_VOXEL_SIZE, args.seed)
-    else:  # argparse's choices normally catch this
-        raise _Failure(f"unknown method {args.method!r}; choose one of {', '.join(_all_methods())}")
+    registrator = build_registrator(args.method, args.voxel_size, args.seed, args.weights)
     pairs = load_data(args.data, seed=args.seed, voxel_size=args.voxel_size)
     if convention is not None and isinstance(pairs, _ConcatPairs):  # each 3dmatch spec gets the pair list
         pairs = _ConcatPairs([convention.select(part) for part in pairs.parts])
@@ -454,10 +550,6 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _all_methods() -> list[str]:
-    return sorted({*METHODS, *LEARNED_METHODS})
-
-
 def _non_negative_int(text: str) -> int:
     try:
         value = int(text)
@@ -492,16 +584,25 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     reg = sub.add_parser("register", help="register SOURCE onto TARGET and print T_target_source",
-                         description="Estimate T_target_source (target ≈ R source + t) for two point cloud files.",
+                         description="Estimate T_target_source (target ≈ R source + t) for two point cloud files, "
+                                     "or for every pair of a manifest (--pairs).",
                          formatter_class=argparse.RawDescriptionHelpFormatter,
-                         epilog="methods:\n" + "\n".join(f"  {k:20s} {d}" for k, (_, d) in METHODS.items()))
-    reg.add_argument("source", help="source cloud (.ply, .pcd, .xyz, .npy, .npz, .bin, .las/.laz)")
-    reg.add_argument("target", help="target cloud")
-    reg.add_argument("--method", choices=sorted(METHODS), default="fpfh-ransac", help="default: fpfh-ransac")
-    reg.add_argument("--voxel-size", type=_positive_float, default=0.05,
-                     help="voxel size in the clouds' units; every radius derives from it (default 0.05)")
+                         epilog=_methods_epilog())
+    reg.add_argument("source", nargs="?", help="source cloud (.ply, .pcd, .xyz, .npy, .npz, .bin, .las/.laz)")
+    reg.add_argument("target", nargs="?", help="target cloud")
+    reg.add_argument("--pairs", metavar="MANIFEST.csv",
+                     help="register many pairs: a CSV with the columns source,target[,voxel_size] (or a folder of "
+                          ".npz pairs); needs -o, which gets one row per pair (a failed pair: its error)")
+    reg.add_argument("--quiet", action="store_true", help="no progress bar (with --pairs)")
+    reg.add_argument("--method", choices=list(METHODS), default="fpfh-ransac", help="default: fpfh-ransac")
+    reg.add_argument("--weights", metavar="PATH", help="for the mtpcr methods: a folder written by pcreg train "
+                                                       "(default: the shipped cpu-small weights)")
+    reg.add_argument("--voxel-size", type=_positive_float, default=None,
+                     help=f"voxel size in the clouds' units; every radius derives from it (classical methods "
+                          f"default {DEFAULT_VOXEL_SIZE}; mtpcr: the model's own)")
     reg.add_argument("--init", metavar="T.txt", help="initial 4x4 T_target_source (for icp)")
-    reg.add_argument("-o", "--output", metavar="T.txt", help="write the estimated 4x4 matrix here")
+    reg.add_argument("-o", "--output", metavar="T.txt",
+                     help="write the estimated 4x4 matrix here (with --pairs: the CSV of every pair's transform)")
     reg.add_argument("--png", metavar="PATH", help="write a before/after picture")
     reg.add_argument("--seed", type=int, default=0, help="random_state of randomized methods (default 0)")
     reg.set_defaults(func=_register)
@@ -511,10 +612,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="benchmark a method on pairs with ground truth (RR, RRE, RTE, IR, FMR, ...)",
                         description="Register every pair of the --data specs and print the papers' metrics.",
                         formatter_class=argparse.RawDescriptionHelpFormatter,
-                        epilog="methods:\n" + "\n".join(f"  {k:20s} {d}" for k, (_, d) in
-                                                         {**METHODS, **LEARNED_METHODS}.items())
-                        + "\n" + spec_epilog)
-    ev.add_argument("--method", choices=_all_methods(), required=True, help="registration method")
+                        epilog=_methods_epilog() + "\n" + spec_epilog)
+    ev.add_argument("--method", choices=list(METHODS), required=True, help="registration method")
     ev.add_argument("--weights", metavar="PATH", help="for the mtpcr methods: a folder written by pcreg train "
                                                       "(default: the shipped cpu-small weights)")
     ev.add_argument("--data", action="append", required=True, metavar="SPEC", help=data_help)
@@ -594,8 +693,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except (_Failure, ValueError, TypeError, OSError, ImportError) as exc:
-        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"pcreg {args.command}: error: {message}", file=sys.stderr)
+        print(f"pcreg {args.command}: error: {error_message(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # pragma: no cover
         return 130

@@ -146,30 +146,34 @@ def _phases(log: dict) -> list[dict]:
 
 
 def write_curve(log: dict, args) -> None:
-    """docs/benchmarks/training.md: the recipe and the per-epoch curve of the exported weights, every phase."""
+    """docs/benchmarks/training.md: the recipe and the per-epoch curve of the exported weights, every stage.
+
+    A stage is one run folder (``_phases``: a warm-started run lists its parent's first); its commands are in
+    ``training_log.json`` and the weights' README, not in the report.
+    """
     phases = _phases(log)
     rows = [row for k, ph in enumerate(phases, 1) for row in _curve_rows(ph["history"], k)]
-    table = markdown_table(["phase", "epoch", "steps", "teacher forced", "lr", "loss", "coarse", "descriptor", "pose",
+    table = markdown_table(["stage", "epoch", "steps", "teacher forced", "lr", "loss", "coarse", "descriptor", "pose",
                             "val. recall", "val. median RRE (deg)", "minutes"], rows)
     text = []
     for k, ph in enumerate(phases, 1):
         st = ph["state"]
         partial = f" + {st['position']} pairs" if st["position"] else ""
-        start = "from scratch" if k == 1 else f"warm-started from the weights of phase {k - 1}"
+        start = "from scratch" if k == 1 else f"warm-started from the weights of stage {k - 1}"
         data = ph.get("data", {})
         pool, seeds = data.get("pool", 1), (data.get("synthetic_seed", 1), data.get("scan_seed", 2))
         drawn = (f"each epoch's pairs drawn afresh from {pool} times as many" if pool > 1
                  else "the same pairs every epoch")
-        text.append(f"Phase {k} ({start}): {st['global_step']} steps ({st['epoch']} full epochs{partial}), "
+        text.append(f"Stage {k} ({start}): {st['global_step']} steps ({st['epoch']} full epochs{partial}), "
                     f"data seeds {seeds[0]} (synthetic) / {seeds[1]} (scans), {drawn}; "
-                    f"recipe `{json.dumps(ph['recipe'])}`, exported by `{ph['command']}`.\n\n"
-                    + "".join(f"Changed at step {s} of phase {k}: {v}.\n\n"
+                    f"recipe `{json.dumps(ph['recipe'])}`.\n\n"
+                    + "".join(f"From step {s} of stage {k} on: {v}.\n\n"
                               for s, v in ph.get("changes", {}).items()))
     body = (f"Shipped `cpu-small` weights, trained on {args.num_synthetic} SyntheticScenes pairs + {args.num_scan} "
             f"ScanPairs pairs per epoch (scans {', '.join(sorted(TRAIN_SCANS))}; rotations up to "
             f"{args.max_rotation:g} deg, overlap 10-90 %). Validation: 24 held-out synthetic pairs (seed 11), "
-            f"RRE < 15 deg and RTE < 12 voxels. Trained in chunks with `--hours`, each phase resumed exactly from "
-            f"the `last.pt` of its run folder.\n\n" + "".join(text) + f"{table}\n")
+            f"RRE < 15 deg and RTE < 12 voxels. Each stage runs in chunks of `--hours`, resuming exactly from "
+            f"the `last.pt` of its run folder; the commands are in the weights' README.\n\n" + "".join(text) + f"{table}\n")
     write_report("training", "Training curve of the shipped cpu-small weights",
                  "python scripts/train_shipped_model.py --run runs/cpu-small --hours H  (then --export)", body)
 

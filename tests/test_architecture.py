@@ -8,6 +8,8 @@ PKG = Path(__file__).resolve().parents[1] / "pcreg"
 COMPONENTS = ("serialization", "ops", "geometry", "solvers", "metrics", "nn", "losses", "features")
 FORBIDDEN_FOR_COMPONENTS = ("data", "registration", "training", "models", "cli", "demo", "viz", "io")
 CORE = ("exceptions", "validation", "config", "_array", "_numba")
+# pcreg.models (the network) sits beside registration and training in layer 3 but below both: they use it.
+FORBIDDEN_FOR_MODELS = ("registration", "training", "cli", "demo")
 
 
 def _pcreg_imports(path: Path) -> set[str]:
@@ -46,6 +48,12 @@ def test_components_do_not_import_upper_layers():
                 continue
             bad = _pcreg_imports(mod) & set(FORBIDDEN_FOR_COMPONENTS)
             assert not bad, f"{mod.relative_to(PKG)} imports upper layer(s) {sorted(bad)}"
+
+
+def test_models_do_not_import_estimators_training_or_front_ends():
+    for mod in _modules_of("models"):
+        bad = _pcreg_imports(mod) & set(FORBIDDEN_FOR_MODELS)
+        assert not bad, f"{mod.relative_to(PKG)} imports upper layer(s) {sorted(bad)}"
 
 
 def test_core_imports_only_core():

@@ -18,7 +18,7 @@ def test_quick_run_writes_its_report_only_where_told(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     text = out.read_text()
-    assert text.startswith("### Ablations")
+    assert text.startswith("<!-- Ablations")
     assert "| ablation | configuration | loss | PIR | IR | RR |" in text
     assert "MT-PCR: hybrid, z-order, no indicator" in text and "Transformer only" in text
     assert "--quick" in text  # the exact command is recorded

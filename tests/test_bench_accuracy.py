@@ -157,7 +157,7 @@ def test_quick_run_is_a_smoke_run_of_every_method_in_every_band(tmp_path):
     after = REPORT.stat().st_mtime_ns if REPORT.exists() else None
     assert after == before, "a quick run must not rewrite docs/benchmarks/accuracy.md"
     text = out.read_text()
-    assert text.startswith("### Accuracy on the held-out test scans") and "--quick" in text
+    assert text.startswith("<!-- Accuracy on the held-out test scans") and "--quick" in text
     assert "Weights `cpu-small`" in text and "real scans: autzen" in text and "real_scans.json" in text
     assert all(name in text for name in scans.scan_names("test"))
     for band in ("30-90 %, rotation <= 60 deg", "10-30 %, rotation <= 60 deg", "30-90 %, any rotation"):

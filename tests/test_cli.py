@@ -75,3 +75,86 @@ def test_bench_lists_and_rejects_unknown(capsys):
     assert "serialization" in capsys.readouterr().out
     assert cli.main(["bench", "nope"]) == 2
     assert "unknown benchmark 'nope'" in capsys.readouterr().err
+
+
+def test_one_method_table_for_register_and_evaluate():
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, __import__("argparse")._SubParsersAction))
+    for command in ("register", "evaluate"):
+        method = next(a for a in sub.choices[command]._actions if a.dest == "method")
+        assert list(method.choices) == list(cli.METHODS), command
+    assert {k for k, m in cli.METHODS.items() if m.learned} == {"mtpcr", "mtpcr-icp", "mtpcr-vote"}
+
+
+def test_register_runs_mtpcr_icp_with_the_shipped_weights(tmp_path, capsys):
+    from pcreg.io import read_transform
+    from pcreg.metrics import rotation_error, translation_error
+
+    out = tmp_path / "T.txt"
+    code = cli.main(["register", str(sample_path("lidar_pair", "source.ply")),
+                     str(sample_path("lidar_pair", "target.ply")), "--method", "mtpcr-icp", "-o", str(out)])
+    assert code == 0
+    T, T_gt = read_transform(out), read_transform(sample_path("lidar_pair", "T_target_source.txt"))
+    assert rotation_error(T, T_gt) < 2.0 and translation_error(T, T_gt) < 0.3
+    assert "mtpcr" in capsys.readouterr().out  # the pipeline's stage timings
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--method", "icp", "--weights", "w"], "--weights is for the learned methods (mtpcr, mtpcr-icp, mtpcr-vote)"),
+    (["--method", "mtpcr", "--weights", "no-such-folder"], "--weights no-such-folder: does not exist"),
+])
+def test_register_weights_errors(args, message):
+    src = str(sample_path("lidar_pair", "source.ply"))
+    proc = run("register", src, src, *args)
+    assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+@pytest.mark.filterwarnings("ignore::pcreg.exceptions.ConvergenceWarning")
+def test_register_many_pairs_from_a_manifest_goes_on_past_a_bad_pair(tmp_path, capsys):
+    import csv
+
+    from pcreg.data import load_lidar_pair
+    from pcreg.io import write_points
+    from pcreg.metrics import translation_error
+
+    pair = load_lidar_pair()
+    write_points(tmp_path / "s.ply", pair.source[::4])
+    write_points(tmp_path / "t.ply", pair.target[::4])
+    (tmp_path / "broken.ply").write_text("not a cloud\n")
+    (tmp_path / "m.csv").write_text("source,target,voxel_size\ns.ply,t.ply,0.5\nbroken.ply,t.ply,\ns.ply,t.ply,\n")
+    out = tmp_path / "T.csv"
+    code = cli.main(["register", "--pairs", str(tmp_path / "m.csv"), "--method", "icp", "--voxel-size", "0.4",
+                     "-o", str(out), "--quiet"])
+    assert code == 1 and "registered 2 of 3 pairs (1 failed)" in capsys.readouterr().out
+    rows = list(csv.DictReader(out.open()))
+    assert list(rows[0]) == list(cli.TRANSFORM_COLUMNS) and len(rows) == 3
+    assert [r["voxel_size"] for r in rows] == ["0.5", "0.4", "0.4"]
+    assert rows[1]["error"].startswith("ValueError:") and "broken.ply" in rows[1]["error"] and rows[1]["t00"] == ""
+    for r in (rows[0], rows[2]):
+        T = np.array([[float(r[f"t{i}{j}"]) for j in range(4)] for i in range(4)])
+        assert r["error"] == "" and translation_error(T, pair.T_target_source) < 0.2
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["a.ply", "b.ply"], "SOURCE/TARGET cannot be combined with --pairs"),
+    ([], "--pairs needs -o/--output"),
+])
+def test_register_pairs_bad_usage(tmp_path, extra, message):
+    (tmp_path / "m.csv").write_text("source,target\n")
+    args = ["register", *extra, "--pairs", str(tmp_path / "m.csv")]
+    if extra:
+        args += ["-o", str(tmp_path / "T.csv")]
+    proc = run(*args)
+    assert proc.returncode == 2 and message in proc.stderr and not (tmp_path / "T.csv").exists()
+    proc = run("register", "--pairs", str(tmp_path / "m.csv"), "-o", str(tmp_path / "T.csv"))
+    assert proc.returncode == 2 and "lists no pairs" in proc.stderr
+    assert run("register").returncode == 2
+
+
+def test_build_registrator_bad_inputs():
+    with pytest.raises(cli._Failure, match="unknown method 'magic'; choose one of fpfh-ransac"):
+        cli.build_registrator("magic")
+    with pytest.raises(cli._Failure, match="--weights is for the learned methods"):
+        cli.build_registrator("fpfh-ransac", weights="w")
+    reg = cli.build_registrator("icp", None)
+    assert reg.voxel_size == cli.DEFAULT_VOXEL_SIZE

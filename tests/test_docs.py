@@ -12,7 +12,7 @@ PUBLIC_MODULES = ("serialization", "ops", "geometry", "solvers", "metrics", "dat
                   "registration", "features", "viz", "cli", "nn.scan", "nn.mamba", "nn.attention", "nn.hybrid",
                   "nn.kpconv", "nn.backbone", "nn.flops", "nn.keypoints", "nn.matching", "nn.compatibility",
                   "nn.coarse", "losses", "models", "models.mtpcr", "models.config", "models.upstream", "config", "data.synthetic", "data.augment", "data.collate",
-                  "data.threedmatch", "data.kitti", "data.eth", "registration.evaluation", "registration.learned",
+                  "data.threedmatch", "data.kitti", "data.eth", "data.pair_files", "registration.evaluation", "registration.learned",
                   "registration.voting",
                   "training", "training.recipe")
 BLOCK = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
@@ -49,3 +49,23 @@ def test_every_public_name_is_documented(module):
         obj = tree[name]
         target = obj.final_target if obj.is_alias else obj
         assert target.docstring and target.docstring.value.strip(), f"pcreg.{module}.{name} has no docstring"
+
+
+DIARY = re.compile(r"\bsessions? \d+|\bphases? \d+|\bissue \d+|\bstop \d+\b|rule set before (looking|running)|"
+                   r"\bkilled at step|\bchanged at step|\bresumed exactly\b|\bruns/phase|\bend of a session|"
+                   r"\bthis session\b|\blast session\b", re.I)
+"""Phrases of a work diary (the history of the work belongs in the issues' closing notes)."""
+
+
+def test_the_docs_and_the_weights_readme_state_results_not_history():
+    pages = [*DOCS.rglob("*.md"), *(DOCS.parent / "pcreg" / "weights").glob("*/README.md"), DOCS.parent / "README.md"]
+    hits = [f"{p.relative_to(DOCS.parent)}:{n}: {m.group(0)!r}" for p in pages
+            for n, line in enumerate(p.read_text().splitlines(), 1) for m in DIARY.finditer(line)]
+    assert not hits, "diary phrases in the docs:\n" + "\n".join(hits)
+
+
+@pytest.mark.parametrize("text", ["in session 9 we", "phase 4b", "see issue 6", "the rule set before looking",
+                                  "killed at step 5000", "Phase 1 (from scratch)", "Changed at step 5000 of phase 1",
+                                  "resumed exactly", "--run runs/phase2c"])
+def test_the_diary_pattern_catches_the_usual_phrases(text):
+    assert DIARY.search(text)

@@ -2,6 +2,7 @@
 
 - :class:`RegistrationPair`: the (source, target, ground truth) type every dataset yields.
 - :func:`load_lidar_pair`: the bundled real LiDAR pair.
+- :class:`PairFiles`: your own pairs, from a folder of ``.npz`` files or a CSV manifest of cloud and pose files.
 - Generators: :class:`ScanPairs` (partial-view pairs cut from any real scan; :func:`overlap_ratio`) and
   :class:`SyntheticScenes` (indoor-like scenes seen by two virtual depth cameras).
 - Benchmark readers for their published layouts: :class:`ThreeDMatchPairs` (3DMatch / 3DLoMatch),
@@ -48,6 +49,7 @@ if TYPE_CHECKING:
         select_kitti_pairs,
         write_kitti_list,
     )
+    from .pair_files import MANIFEST_COLUMNS, NPZ_KEYS, PairFiles
     from .scan_pairs import ScanPairs, overlap_ratio
     from .synthetic import KINECT_NOISE, SyntheticScenes, render_depth
     from .threedmatch import THREEDMATCH_LAYOUTS, THREEDMATCH_PAIR_LISTS, ThreeDMatchPairList, ThreeDMatchPairs
@@ -67,6 +69,7 @@ _LAZY = {
     "Compose": "augment", "AUGMENTATION_PRESETS": "augment", "AugmentedPairs": "augment",
     "euler_to_rotation": "augment",
     "PairBatch": "collate", "collate_pairs": "collate",
+    "PairFiles": "pair_files", "NPZ_KEYS": "pair_files", "MANIFEST_COLUMNS": "pair_files",
 }
 
 __all__ = ["RegistrationPair", "SAMPLES", "load_lidar_pair", "sample_path", *_LAZY]

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from ..exceptions import UnsafePickleError
+from ..exceptions import UnsafePickleError, error_message
 
 __all__ = ["ALLOWED_GLOBALS", "load_pickle", "load_pth"]
 
@@ -223,7 +223,7 @@ def load_pth(path: str | os.PathLike) -> Any:
             obj = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises UnpicklingError / RuntimeError for refused globals and bad files
         raise ValueError(
-            f"{str(p)!r} could not be loaded with torch.load(weights_only=True): {str(exc).splitlines()[0]}. "
+            f"{str(p)!r} could not be loaded with torch.load(weights_only=True): {error_message(exc)}. "
             "pcreg only reads .pth files holding numpy arrays or tensors"
         ) from None
     return _to_numpy(obj)

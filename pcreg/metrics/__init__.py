@@ -1,4 +1,5 @@
-"""Registration metrics: pose errors, RMSE, registration recall per benchmark protocol, correspondence metrics.
+"""Registration metrics: pose errors, RMSE, registration recall per benchmark protocol, correspondence metrics,
+and the fitness / inlier RMSE of an estimate.
 
 Every metric takes numpy arrays or torch tensors (any device and float dtype) and computes in float64 on the
 host. Results are Python ``float`` for one pair and float64 numpy arrays of shape (B,) for a batch, whatever
@@ -10,6 +11,8 @@ the input kind: metrics are reported numbers, not differentiable quantities (use
   `PROTOCOLS` (3DMatch, 3DLoMatch, KITTI, the three ETH levels) or custom thresholds.
 - Correspondences: `inlier_ratio` (with CAST's IR@n selection), `feature_match_recall`,
   `patch_inlier_ratio`, `patch_matching_recall`.
+- Alignment without ground truth: `evaluate_registration` (fitness, inlier RMSE and nearest-neighbour pairs
+  under an estimate, as a `RegistrationResult` reports them).
 - 3DMatch benchmark files: `read_gt_log`, `read_gt_info`.
 
 Examples:
@@ -23,6 +26,7 @@ Examples:
 from __future__ import annotations
 
 from .correspondence import feature_match_recall, inlier_ratio, patch_inlier_ratio, patch_matching_recall
+from .fitness import evaluate_registration
 from .pose import rmse, rmse_3dmatch, rotation_error, translation_error
 from .recall import (
     PROTOCOL_GROUPS,
@@ -49,6 +53,7 @@ __all__ = [
     "feature_match_recall",
     "patch_inlier_ratio",
     "patch_matching_recall",
+    "evaluate_registration",
     "read_gt_log",
     "read_gt_info",
 ]

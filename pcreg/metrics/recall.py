@@ -164,11 +164,20 @@ def _resolve(protocol: Any, rre_threshold: Any, rte_threshold: Any, rmse_thresho
     return [replace(PROTOCOLS[key], **overrides)], False
 
 
-def _prepare(T_est: Any, T_gt: Any, infos: Any, scenes: Any, protocols: list[RecallProtocol]):
+def _prepare(T_est: Any, T_gt: Any, infos: Any, scenes: Any, protocols: list[RecallProtocol],
+             failed: Any = None):
     Te, _ = as_transforms(T_est, "T_est")
     Tg, _ = as_transforms(T_gt, "T_gt")
     same_length(Te, "T_est", Tg, "T_gt")
     n = Te.shape[0]
+    if failed is None:
+        failed = np.zeros(n, dtype=bool)
+    else:
+        arr = np.asarray(failed)
+        if arr.dtype != bool or arr.shape != (n,):
+            raise ValueError(f"failed must be a bool array of shape (B,) = ({n},), one flag per pair, got "
+                             f"{arr.dtype} {arr.shape}")
+        failed = arr
     S = None
     if any(p.rmse_threshold is not None for p in protocols):
         if infos is None:
@@ -187,11 +196,12 @@ def _prepare(T_est: Any, T_gt: Any, infos: Any, scenes: Any, protocols: list[Rec
     rre = np.atleast_1d(rotation_error(Te, Tg))
     rte = np.atleast_1d(translation_error(Te, Tg))
     err_rmse = None if S is None else np.atleast_1d(rmse_3dmatch(Te, Tg, S))
-    return rre, rte, err_rmse, scene_list
+    return rre, rte, err_rmse, scene_list, failed
 
 
-def _success(p: RecallProtocol, rre: np.ndarray, rte: np.ndarray, err_rmse: np.ndarray | None) -> np.ndarray:
-    ok = np.ones(rre.shape[0], dtype=bool)
+def _success(p: RecallProtocol, rre: np.ndarray, rte: np.ndarray, err_rmse: np.ndarray | None,
+             failed: np.ndarray) -> np.ndarray:
+    ok = ~failed
     if p.rre_threshold is not None:
         ok &= rre < p.rre_threshold
     if p.rte_threshold is not None:
@@ -211,6 +221,7 @@ def registration_recall(
     rmse_threshold: float | None = None,
     infos: Any = None,
     scenes: Sequence[Any] | None = None,
+    failed: Any = None,
     return_mask: bool = False,
 ) -> float | tuple[float, np.ndarray] | dict[str, float] | tuple[dict[str, float], dict[str, np.ndarray]]:
     r"""Registration recall: the fraction of pairs registered under a benchmark's protocol.
@@ -234,6 +245,9 @@ def registration_recall(
         rmse_threshold: metres; replaces or adds the 3DMatch RMSE condition (needs ``infos``).
         infos: gt.info matrices (B, 6, 6), needed when an RMSE threshold applies.
         scenes: one scene label per pair; when given, recall is averaged per scene then over scenes.
+        failed: (B,) bool, True for a pair whose registration failed outright (the method raised): it counts
+            in the denominator and never succeeds, whatever its ``T_est`` (any rigid transform, e.g. the
+            identity).
         return_mask: also return the per-pair success mask.
 
     Returns:
@@ -260,10 +274,10 @@ def registration_recall(
     """
     protocols, group = _resolve(protocol, rre_threshold, rte_threshold, rmse_threshold)
     return_mask = check_bool(return_mask, "return_mask")
-    rre, rte, err_rmse, scene_list = _prepare(T_est, T_gt, infos, scenes, protocols)
+    rre, rte, err_rmse, scene_list, failed = _prepare(T_est, T_gt, infos, scenes, protocols, failed)
     recalls, masks = {}, {}
     for p in protocols:
-        mask = _success(p, rre, rte, err_rmse)
+        mask = _success(p, rre, rte, err_rmse, failed)
         recalls[p.name] = scene_mean(mask, scene_list)
         masks[p.name] = mask
     if group:
@@ -282,6 +296,7 @@ def pose_error_summary(
     rmse_threshold: float | None = None,
     infos: Any = None,
     scenes: Sequence[Any] | None = None,
+    failed: Any = None,
 ) -> PoseErrorSummary | dict[str, PoseErrorSummary]:
     """The papers' summary: registration recall plus RRE/RTE mean and median over the successful pairs.
 
@@ -299,6 +314,7 @@ def pose_error_summary(
         rmse_threshold: as in `registration_recall`.
         infos: as in `registration_recall`.
         scenes: one scene label per pair; recall is then averaged per scene, then over scenes.
+        failed: as in `registration_recall`: pairs that count as failures whatever their estimate.
 
     Returns:
         A `PoseErrorSummary` (means and medians are NaN when no pair succeeded); for the group
@@ -319,10 +335,10 @@ def pose_error_summary(
         (0.6667, 0.3, 2)
     """
     protocols, group = _resolve(protocol, rre_threshold, rte_threshold, rmse_threshold)
-    rre, rte, err_rmse, scene_list = _prepare(T_est, T_gt, infos, scenes, protocols)
+    rre, rte, err_rmse, scene_list, failed = _prepare(T_est, T_gt, infos, scenes, protocols, failed)
     out = {}
     for p in protocols:
-        mask = _success(p, rre, rte, err_rmse)
+        mask = _success(p, rre, rte, err_rmse, failed)
         k = int(mask.sum())
 
         def stat(f, v):

@@ -1,6 +1,6 @@
 """MT-PCR: the coarse-to-fine registration network (CAST pipeline, Mamba superpoint self-attention).
 
-A pair flows through four stages (reference: ``cast-pipeline.md`` sections 1 and 8b):
+A pair flows through four stages (CAST, Huang et al., NeurIPS 2024; ``docs/guide/mtpcr.md``):
 
 1. **Features.** Both clouds, voxelized at ``voxel_size`` and packed ``[target; source]``, go through the
    KPConv-FPN (:class:`~pcreg.nn.backbone.KPConvFPN`): level 1 gives the *dense* points, level 2 the
@@ -286,8 +286,7 @@ class MTPCR(nn.Module):
         Returns:
             :class:`MTPCRInputs` on the model's device.
         """
-        from ..ops import knn
-        from ..registration.classical import downsample
+        from ..ops import downsample, knn
 
         cfg = self.config
         rng = check_random_state(random_state)

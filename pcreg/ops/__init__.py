@@ -1,9 +1,9 @@
-"""Point cloud operators for KPConv-style pipelines: grid subsampling, radius and k-nearest neighbours (and
-:class:`KDTree`, a reusable index), normals, and neighbour-limit calibration. Numba kernels, numpy or torch
-in, the same kind out.
+"""Point cloud operators for KPConv-style pipelines: grid subsampling (and :func:`downsample`, which also
+keeps one representative input point per voxel), radius and k-nearest neighbours (and :class:`KDTree`, a
+reusable index), normals, and neighbour-limit calibration. Numba kernels, numpy or torch in, the same kind out.
 
-Every function accepts a single cloud or a *packed batch* (clouds concatenated along the first axis
-with a ``lengths`` array of their sizes); neighbourhoods and voxels never mix clouds, and indices are
+Every function but :func:`downsample` accepts a single cloud or a *packed batch* (clouds concatenated along
+the first axis with a ``lengths`` array of their sizes); neighbourhoods and voxels never mix clouds, and indices are
 global into the packed array. Index outputs are int64 (numpy, or torch on the input's device); float
 outputs keep the input's float dtype. Results are deterministic and do not depend on the number of
 numba threads.
@@ -23,13 +23,14 @@ from __future__ import annotations
 from .calibration import calibrate_neighbor_limits
 from .neighbors import KDTree, Neighbors, knn, radius_neighbors
 from .normals import estimate_normals
-from .subsample import Subsampled, grid_subsample
+from .subsample import Subsampled, downsample, grid_subsample
 
 __all__ = [
     "KDTree",
     "Neighbors",
     "Subsampled",
     "calibrate_neighbor_limits",
+    "downsample",
     "estimate_normals",
     "grid_subsample",
     "knn",

@@ -1,4 +1,5 @@
-"""Voxel-grid subsampling to barycentres (KPConv's ``grid_subsample``), single clouds or packed batches."""
+"""Voxel-grid subsampling to barycentres (KPConv's ``grid_subsample``), single clouds or packed batches, and
+:func:`downsample`, the same voxelization with one representative input point per voxel."""
 
 from __future__ import annotations
 
@@ -6,10 +7,12 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from .._array import to_numpy
+from ..validation import check_points
 from . import _kernels as K
 from ._prep import check_grid_scale, offsets_of, positive, prepare_lengths, prepare_points
 
-__all__ = ["Subsampled", "grid_subsample"]
+__all__ = ["Subsampled", "downsample", "grid_subsample"]
 
 
 class Subsampled(NamedTuple):
@@ -86,3 +89,50 @@ def grid_subsample(points: Any, voxel_size: float, *, lengths: Any = None) -> Su
         prep.kind.wrap(np.diff(voxel_offsets)),
         prep.kind.wrap(inverse),
     )
+
+
+def downsample(points: Any, voxel_size: float | None) -> tuple[Any, Any]:
+    """Voxel barycentres of ``points`` and, for each voxel, the index of its first input point.
+
+    The barycentres are those of :func:`grid_subsample` (same voxels, same first-occurrence order). The
+    representatives let results computed on the downsampled cloud (correspondences, say) index the input
+    cloud: voxel ``j`` is represented by input point ``first[j]``, the first input point that fell in it.
+    With ``voxel_size=None`` the points are returned as they are (after validation), with the identity
+    index map. A single cloud; for a packed batch use :func:`grid_subsample` with ``lengths``.
+
+    Args:
+        points: (N, 3) numpy array or torch tensor.
+        voxel_size: voxel edge length, > 0, in the points' unit; or None for no downsampling.
+
+    Returns:
+        ``(sub_points, first)``: the (M, 3) barycentres in the input's kind and float dtype, and the (M,)
+            int64 index of each voxel's first input point (numpy, or a tensor on the input's device).
+
+    Shape:
+        - points: (N, 3) -> sub_points (M, 3), M <= N
+        - first: (M,), values in [0, N), increasing
+
+    Raises:
+        ValueError: NaN/inf or no points, wrong shape, non-positive ``voxel_size`` (see :func:`grid_subsample`).
+        TypeError: non-numeric input.
+
+    Example:
+        >>> import numpy as np
+        >>> from pcreg.ops import downsample
+        >>> pts = np.array([[0.1, 0.1, 0.1], [5.2, 0.0, 0.0], [0.3, 0.3, 0.3]])
+        >>> sub, first = downsample(pts, 1.0)
+        >>> sub.round(2).tolist(), first.tolist()
+        ([[0.2, 0.2, 0.2], [5.2, 0.0, 0.0]], [0, 1])
+    """
+    host, kind = to_numpy(points)
+    if voxel_size is None:
+        n = check_points(host, "points", dtype=None).shape[0]
+        return points, kind.wrap(np.arange(n, dtype=np.int64))
+    sub = grid_subsample(points, voxel_size)
+    inverse = to_numpy(sub.inverse)[0]
+    # Voxels are numbered by first occurrence: voxel j first appears where the running maximum of inverse
+    # reaches j, so the representatives are the positions where inverse exceeds every earlier entry.
+    new = np.empty(len(inverse), dtype=bool)
+    new[0] = True
+    new[1:] = inverse[1:] > np.maximum.accumulate(inverse)[:-1]
+    return sub.points, kind.wrap(np.flatnonzero(new).astype(np.int64, copy=False))

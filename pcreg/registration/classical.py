@@ -27,31 +27,13 @@ __all__ = ["FPFHRansacRegistrator", "ICPRegistrator", "downsample"]
 logger = logging.getLogger(__name__)
 
 
-def downsample(points: np.ndarray, voxel_size: float | None) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel barycentres of ``points`` and, for each voxel, the index of its first input point.
+def __getattr__(name: str):
+    # ``downsample`` moved to pcreg.ops; this documented path stays valid (loaded lazily: pcreg.ops imports numba).
+    if name == "downsample":
+        from ..ops import downsample
 
-    With ``voxel_size=None`` the points are returned as they are, with the identity index map. The
-    representatives let results on the downsampled clouds (correspondences) index the input clouds.
-
-    Shape:
-        points: (N, 3) -> (M, 3), representatives (M,) int64.
-
-    Examples:
-        >>> import numpy as np
-        >>> from pcreg.registration.classical import downsample
-        >>> pts = np.array([[0.1, 0.1, 0.1], [5.2, 0.0, 0.0], [0.3, 0.3, 0.3]])
-        >>> sub, first = downsample(pts, 1.0)
-        >>> sub.round(2).tolist(), first.tolist()
-        ([[0.2, 0.2, 0.2], [5.2, 0.0, 0.0]], [0, 1])
-    """
-    if voxel_size is None:
-        return points, np.arange(len(points), dtype=np.int64)
-    from ..ops import grid_subsample
-
-    sub = grid_subsample(points, voxel_size)
-    first = np.empty(len(sub.points), dtype=np.int64)
-    first[sub.inverse[::-1]] = np.arange(len(points) - 1, -1, -1, dtype=np.int64)
-    return sub.points, first
+        return downsample
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class ICPRegistrator(BaseRegistrator):
@@ -123,6 +105,7 @@ class ICPRegistrator(BaseRegistrator):
         return 2.0 * float(self.voxel_size)
 
     def _register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None) -> RegistrationResult:
+        from ..ops import downsample
         from ..solvers import icp
 
         t0 = time.perf_counter()
@@ -344,6 +327,7 @@ class FPFHRansacRegistrator(BaseRegistrator):
 
     def _register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None) -> RegistrationResult:
         from ..features.fpfh import _fpfh, _radius_normals
+        from ..ops import downsample
 
         timings = dict.fromkeys(_STAGES, 0.0)
         if init is not None:
@@ -397,6 +381,7 @@ class FPFHRansacRegistrator(BaseRegistrator):
 
     def _run_pcreg(self, src, tgt, ns, nt, fs, ft, voxel, timings, info):
         from ..features.matching import _match
+        from ..metrics import evaluate_registration
         from ..solvers import icp, ransac
 
         threshold = self._scale("distance_threshold", voxel)
@@ -421,7 +406,7 @@ class FPFHRansacRegistrator(BaseRegistrator):
         T = np.asarray(res.transformation)
         info["ransac_transformation"] = T.copy()
         if self.refine is None:
-            fitness, rmse, pairs = _evaluate(src, tgt, T, threshold)
+            fitness, rmse, pairs = evaluate_registration(src, tgt, T, threshold)
             return T, fitness, rmse, pairs, True
         t2 = time.perf_counter()
         with _Recorder() as rec:
@@ -488,15 +473,3 @@ class FPFHRansacRegistrator(BaseRegistrator):
 def _o3d_rmse(result: Any) -> float:
     """Open3D reports 0 RMSE when nothing matched; pcreg reports inf."""
     return float(result.inlier_rmse) if len(result.correspondence_set) else math.inf
-
-
-def _evaluate(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, distance: float):
-    """Fitness, inlier RMSE and (source, target) nearest-neighbour pairs within ``distance`` under ``T``."""
-    from ..ops import knn
-
-    idx, dist = knn(src @ T[:3, :3].T + T[:3, 3], tgt, 1)
-    d = np.asarray(dist, dtype=np.float64)[:, 0]
-    rows = np.flatnonzero(d < distance)
-    rmse = float(np.sqrt(np.mean(d[rows] ** 2))) if rows.size else math.inf
-    pairs = np.stack([rows, np.asarray(idx)[rows, 0]], axis=1)
-    return rows.size / len(src), rmse, pairs

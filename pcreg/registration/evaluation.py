@@ -15,6 +15,9 @@ The metrics (see :mod:`pcreg.metrics` and the CAST / MT-PCR evaluation):
   PIR > 0.2, for methods that report coarse correspondences (MT-PCR); NaN otherwise.
 - Time per pair (median and mean of the ``register`` call) and the number of failures (``converged=False``).
 
+A pair whose ``register`` raises is recorded with its error (``record["error"]``, counted in
+``summary["errors"]``) and scored as a failure under every protocol; the evaluation goes on with the next pair.
+
 Named conventions (:data:`EVALUATION_CONVENTIONS`, ``convention=``) reproduce a paper's evaluation code on
 3DMatch / 3DLoMatch: its pair list, its FMR threshold and its IR definition:
 
@@ -43,6 +46,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from ..data.threedmatch import THREEDMATCH_PAIR_LISTS, ThreeDMatchPairs
+from ..exceptions import describe_error
 from ..validation import check_scalar, check_transform
 from .base import DEFAULT_RRE_THRESHOLD, DEFAULT_RTE_THRESHOLD, BaseRegistrator, RegistrationResult, _pair_arrays, as_points
 
@@ -204,12 +208,14 @@ class EvaluationReport:
         records: one dict per pair: ``index``, ``name``, ``scene``, ``rre`` (degrees), ``rte`` (input units),
             ``success`` (protocol name -> bool), ``converged``, ``time`` (seconds), ``fitness``,
             ``num_correspondences``, ``inlier_ratio`` (``str(n)`` -> IR@n, NaN without correspondences),
-            ``num_coarse_correspondences`` and ``patch_inlier_ratio`` (NaN when the method has none).
+            ``num_coarse_correspondences`` and ``patch_inlier_ratio`` (NaN when the method has none),
+            ``error`` (None, or ``"ExceptionType: message"`` when ``register`` raised; the errors are NaN).
         summary: the metrics over all pairs: ``num_pairs``; ``protocols`` (name -> ``recall``,
             ``rre_mean``, ``rre_median``, ``rte_mean``, ``rte_median`` over the pairs that pass it, and
             ``num_successes``); ``rre_mean_all``, ``rre_median_all``, ``rte_mean_all``, ``rte_median_all``
-            over every pair; ``inlier_ratio`` and ``feature_match_recall`` (``str(n)`` -> mean IR@n, FMR@n);
-            ``patch_inlier_ratio``, ``patch_matching_recall``; ``time_median``, ``time_mean``; ``failures``.
+            over every pair that was registered; ``inlier_ratio`` and ``feature_match_recall`` (``str(n)`` -> mean IR@n, FMR@n);
+            ``patch_inlier_ratio``, ``patch_matching_recall``; ``time_median``, ``time_mean``; ``failures``;
+            ``errors`` (pairs whose ``register`` raised).
         settings: what the numbers were computed with: ``convention`` (its name, or None) and
             ``convention_description``; ``benchmark``, ``pair_list`` and ``non_consecutive`` of
             :class:`~pcreg.data.ThreeDMatchPairs` (None for other pairs); ``protocols``, ``inlier_threshold``,
@@ -339,6 +345,12 @@ class EvaluationReport:
             rows.append(("PIR / PMR", f"{_fmt(s['patch_inlier_ratio'], '%')} / {_fmt(s['patch_matching_recall'], '%')}"))
         rows.append(("time per pair, median / mean", f"{_fmt(s['time_median'], 's')} / {_fmt(s['time_mean'], 's')}"))
         rows.append(("failures (converged=False)", str(s["failures"])))
+        errors = [r for r in self.records if r.get("error")]
+        if errors:
+            first = f"{errors[0]['name']}: {errors[0]['error']}"
+            first = first if len(first) <= 120 else first[:117] + "..."
+            rows.append(("errors (register raised; scored as failures)",
+                         f"{len(errors)} (first: {first})".replace("|", "\\|")))
         width = max(len(r[0]) for r in rows)
         lines = [f"| {'metric'.ljust(width)} | value |", f"|{'-' * (width + 2)}|-------|"]
         lines += [f"| {k.ljust(width)} | {v} |" for k, v in rows]
@@ -456,6 +468,20 @@ def _resolve_convention(convention: Any) -> EvaluationConvention | None:
 
 def _is_3dlomatch(pairs: Any) -> bool:
     return isinstance(pairs, ThreeDMatchPairs) and pairs.benchmark_name == "3DLoMatch"
+
+
+def _record_head(i: int, pair: Any, extras: dict) -> dict[str, Any]:
+    return {"index": i, "name": str(getattr(pair, "name", "") or f"pair {i}"),
+            "scene": extras["scene"] if isinstance(extras.get("scene"), str) else ""}
+
+
+def _error_record(i: int, pair: Any, extras: dict, exc: Exception, seconds: float, counts) -> dict[str, Any]:
+    """The record of a pair whose ``register`` raised: a failure under every protocol, with the error."""
+    nan = float("nan")
+    return {**_record_head(i, pair, extras), "rre": nan, "rte": nan, "success": {}, "converged": False,
+            "time": seconds, "fitness": nan, "num_correspondences": 0,
+            "inlier_ratio": {str(n): nan for n in counts}, "num_coarse_correspondences": 0,
+            "patch_inlier_ratio": nan, "error": describe_error(exc)}
 
 
 def _stat(f, values: np.ndarray) -> float:
@@ -622,7 +648,15 @@ def evaluate(
                 "files, or a threshold protocol (e.g. rre_threshold=15, rte_threshold=0.3)"
             )
         t0 = time.perf_counter()
-        result = registrator.register(src, tgt)
+        try:
+            result = registrator.register(src, tgt)
+        except Exception as exc:  # one pair that cannot be registered must not end the evaluation
+            records.append(_error_record(i, pair, extras, exc, time.perf_counter() - t0, counts))
+            T_est.append(np.eye(4))  # scored as a failure through `failed`, whatever it is
+            T_gt.append(T)
+            infos.append(extras.get("info"))
+            scenes.append(records[-1]["scene"])
+            continue
         seconds = time.perf_counter() - t0
 
         p, q, w = _correspondences(result, src, tgt)
@@ -638,9 +672,7 @@ def evaluate(
         else:
             pir, n_coarse = float("nan"), 0
         records.append({
-            "index": i,
-            "name": str(getattr(pair, "name", "") or f"pair {i}"),
-            "scene": extras["scene"] if isinstance(extras.get("scene"), str) else "",
+            **_record_head(i, pair, extras),
             "rre": float(rotation_error(result.transformation, T)),
             "rte": float(translation_error(result.transformation, T)),
             "success": {},
@@ -651,6 +683,7 @@ def evaluate(
             "inlier_ratio": irs,
             "num_coarse_correspondences": int(n_coarse),
             "patch_inlier_ratio": float(pir),
+            "error": None,
         })
         T_est.append(result.transformation)
         T_gt.append(T)
@@ -658,14 +691,16 @@ def evaluate(
         scenes.append(records[-1]["scene"])
 
     Te, Tg = np.stack(T_est), np.stack(T_gt)
+    failed = np.array([r["error"] is not None for r in records])
     info_arr = None
     if need_info:
         info_arr = np.stack([np.asarray(v, dtype=np.float64) for v in infos])
     summary_protocols: dict[str, Any] = {}
     for proto in protocols:
         scene_arg = scenes if proto.per_scene and all(scenes) else None
-        s = pose_error_summary(Te, Tg, proto, infos=info_arr, scenes=scene_arg)
-        _, mask = registration_recall(Te, Tg, proto, infos=info_arr, scenes=scene_arg, return_mask=True)
+        s = pose_error_summary(Te, Tg, proto, infos=info_arr, scenes=scene_arg, failed=failed)
+        _, mask = registration_recall(Te, Tg, proto, infos=info_arr, scenes=scene_arg, failed=failed,
+                                      return_mask=True)
         key = _protocol_key(proto)
         for rec, ok in zip(records, mask):
             rec["success"][key] = bool(ok)
@@ -673,8 +708,8 @@ def evaluate(
                                   "rte_mean": s.rte_mean, "rte_median": s.rte_median,
                                   "num_successes": s.num_successes}
 
-    rre = np.array([r["rre"] for r in records])
-    rte = np.array([r["rte"] for r in records])
+    rre = np.array([r["rre"] for r in records])[~failed]
+    rte = np.array([r["rte"] for r in records])[~failed]
     times = np.array([r["time"] for r in records])
     ir_summary, fmr_summary = {}, {}
     for n in counts:
@@ -702,6 +737,7 @@ def evaluate(
         "time_median": _stat(np.median, times),
         "time_mean": _stat(np.mean, times),
         "failures": int(sum(not r["converged"] for r in records)),
+        "errors": int(failed.sum()),
     }
     settings = {
         "convention": None if conv is None else conv.name,

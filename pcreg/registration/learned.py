@@ -445,9 +445,9 @@ class MTPCRRegistrator(BaseRegistrator):
                                        "target": to_np(out.target_nodes[out.coarse_correspondences[:, 0]])},
             **out.info,
         }
-        from .classical import _evaluate
+        from ..metrics import evaluate_registration
 
-        fitness, rmse, _ = _evaluate(source, target, T, 2.0 * (self.voxel_size or model.config.voxel_size))
+        fitness, rmse, _ = evaluate_registration(source, target, T, 2.0 * (self.voxel_size or model.config.voxel_size))
         if not out.converged:
             warnings.warn("MT-PCR found too few or degenerate correspondences; the pose is unreliable",
                           ConvergenceWarning, stacklevel=3)

@@ -125,7 +125,7 @@ class VotingRegistrator(BaseRegistrator):
     # -- registration ----------------------------------------------------------------------------------
 
     def _register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None) -> RegistrationResult:
-        from .classical import _evaluate
+        from ..metrics import evaluate_registration
 
         tolerance = self._tolerance()
         start = np.eye(4) if init is None else init
@@ -142,7 +142,7 @@ class VotingRegistrator(BaseRegistrator):
             refined = None if self.refiner is None else self.refiner.register(source, target, init=raw.transformation)
             final = (raw if refined is None else refined).transformation
             views.append({"name": name, "raw": raw, "refined": refined, "final": final,
-                          "fitness": _evaluate(source, target, final, tolerance)[0]})
+                          "fitness": evaluate_registration(source, target, final, tolerance)[0]})
         t1 = time.perf_counter()
         support = pose_agreement(np.stack([v["final"] for v in views]), self.rotation_tolerance,
                                  tolerance).sum(axis=1)

@@ -10,14 +10,14 @@ import pytest
 import pcreg.metrics
 
 MODULES = ["pcreg.metrics", "pcreg.metrics.pose", "pcreg.metrics.recall", "pcreg.metrics.correspondence",
-           "pcreg.metrics.threedmatch"]
+           "pcreg.metrics.fitness", "pcreg.metrics.threedmatch"]
 
 
 def test_all_is_complete_and_resolvable():
     for name in pcreg.metrics.__all__:
         assert hasattr(pcreg.metrics, name), name
-    public = {n for n in dir(pcreg.metrics) if not n.startswith("_")} - {"annotations", "correspondence", "pose",
-                                                                          "recall", "threedmatch"}
+    public = {n for n in dir(pcreg.metrics) if not n.startswith("_")} - {"annotations", "correspondence", "fitness",
+                                                                          "pose", "recall", "threedmatch"}
     assert public == set(pcreg.metrics.__all__)
 
 

@@ -18,8 +18,9 @@ from pcreg._numba import num_threads
 from pcreg.exceptions import ConvergenceWarning
 from pcreg.geometry import apply_transform, invert_transform, random_transform
 from pcreg.metrics import rotation_error, translation_error
+from pcreg.ops import downsample
 from pcreg.registration import ICPRegistrator, RegistrationPipeline, load
-from pcreg.registration.classical import FPFHRansacRegistrator, downsample
+from pcreg.registration.classical import FPFHRansacRegistrator
 
 sklearn_base = pytest.importorskip("sklearn.base")
 

@@ -349,3 +349,41 @@ def test_bad_convention_arguments(pairs, kwargs, error, message):
     with pytest.raises(error) as exc:
         evaluate(FakeRegistrator(OUTPUTS), pairs, **kwargs)
     assert message in str(exc.value)
+
+
+class RaisesOnSecondPair(FakeRegistrator):
+    """Registers as FakeRegistrator, except that its second call raises (a cloud too small, say)."""
+
+    def _register(self, source, target, init):
+        if getattr(self, "calls_", -1) == 0:
+            self.calls_ = 1
+            raise ValueError("a cloud has 1 points at pyramid level 2\nsecond line")
+        return super()._register(source, target, init)
+
+
+def test_a_pair_that_raises_is_a_recorded_failure_and_the_run_goes_on(pairs, tmp_path):
+    outputs = [OUTPUTS[0], None, OUTPUTS[0]]  # pair 0 and 2 succeed, pair 1 raises
+    report = evaluate(RaisesOnSecondPair(outputs), pairs, num_correspondences=(2,))
+    s, recs = report.summary, report.records
+    assert [r["error"] for r in recs] == [None, "ValueError: a cloud has 1 points at pyramid level 2", None]
+    assert s["errors"] == 1 and s["num_pairs"] == 3 and s["failures"] == 1
+    (proto,) = s["protocols"].values()
+    assert proto["num_successes"] == 2 and proto["recall"] == pytest.approx(2 / 3)
+    assert [r["success"]["RRE<15deg,RTE<0.3"] for r in recs] == [True, False, True]
+    assert math.isnan(recs[1]["rre"]) and s["rte_median_all"] == pytest.approx(0.1)  # over registered pairs
+    table = report.to_markdown()
+    row = next(line for line in table.splitlines() if line.startswith("| errors (register raised"))
+    assert row.split("|")[2].strip() == "1 (first: p1: ValueError: a cloud has 1 points at pyramid level 2)"
+    back = type(report).from_json(report.to_json(tmp_path / "r.json"))
+    assert back.records[1]["error"] == recs[1]["error"] and back.summary["errors"] == 1
+
+
+def test_failed_flags_in_the_recall_metrics():
+    from pcreg.metrics import pose_error_summary, registration_recall
+
+    T = np.stack([np.eye(4)] * 3)
+    failed = np.array([False, True, False])
+    assert registration_recall(T, T, rte_threshold=0.3, failed=failed) == pytest.approx(2 / 3)
+    assert pose_error_summary(T, T, rte_threshold=0.3, failed=failed).num_successes == 2
+    with pytest.raises(ValueError, match=r"failed must be a bool array of shape \(B,\) = \(3,\)"):
+        registration_recall(T, T, rte_threshold=0.3, failed=[0, 1, 0])

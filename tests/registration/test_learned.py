@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from pcreg.exceptions import NotFittedError
+from pcreg.metrics import rotation_error, translation_error
 from pcreg.registration import MTPCRRegistrator, load
 from pcreg.registration.learned import PRETRAINED, WEIGHTS_NAME, _weights_folder
 
@@ -313,13 +314,20 @@ def test_unreadable_weights_file(tmp_path):
 
 
 def test_the_shipped_weights_give_the_demo_pose(lidar_pair):
-    """The shipped cpu-small network on the bundled pair: the pose the demo has always printed."""
+    """The shipped cpu-small network on the bundled pair: the pose the demo prints (RRE 0.38 deg, RTE 4.6 cm).
+
+    Pinned to 1e-6: a change of the CPU kernels' rounding (e.g. float64 sums in the fused ones) can move the
+    discrete choices of the pipeline and so the pose; re-pin only after checking it is still right.
+    """
     reg = MTPCRRegistrator.from_pretrained("cpu-small", verbose=0, device="cpu")
-    expected = np.array([[0.9999756217, 0.006970420014, -0.000389114663, 0.441122740507],
-                         [-0.006971633993, 0.999970555305, -0.00321128522, 0.137426927686],
-                         [0.000366719178, 0.003213919699, 0.999994754791, -0.028100684285],
+    expected = np.array([[0.9999727010727, 0.007323118392378, -0.0009730940219015, 0.4537585377693],
+                         [-0.007320915348828, 0.9999706745148, 0.002248632954434, 0.1496794819832],
+                         [0.0009895325638354, -0.00224144756794, 0.9999970197678, -0.03323335945606],
                          [0.0, 0.0, 0.0, 1.0]])
-    np.testing.assert_allclose(reg.predict(lidar_pair.source, lidar_pair.target), expected, atol=1e-6)
+    T = reg.predict(lidar_pair.source, lidar_pair.target)
+    assert rotation_error(T, lidar_pair.T_target_source) < 1.0
+    assert translation_error(T, lidar_pair.T_target_source) < 0.1
+    np.testing.assert_allclose(T, expected, atol=1e-6)
 
 
 def test_from_upstream_registers_a_pair_with_a_checkpoint_written_by_the_authors_code(tmp_path):
