@@ -54,19 +54,20 @@ def _icp(voxel_size: float | None, seed: int, weights: str | None = None):
 
 def _load_mtpcr(voxel_size: float | None, seed: int, weights: str | None):
     from .registration.base import CONFIG_NAME, load
-    from .registration.learned import MTPCRRegistrator
+    from .registration.learned import PRETRAINED, RECOMMENDED, MTPCRRegistrator
 
-    if weights is None:
+    if weights is None or weights in PRETRAINED:
+        name = RECOMMENDED if weights is None else weights
         try:
-            reg = MTPCRRegistrator.from_pretrained("cpu-small")
+            reg = MTPCRRegistrator.from_pretrained(name)
         except FileNotFoundError:
-            raise _Failure("the shipped 'cpu-small' weights are not installed (pcreg/weights/cpu-small); "
+            raise _Failure(f"the shipped {name!r} weights are not installed (pcreg/weights/{PRETRAINED[name]}); "
                            "pass --weights FOLDER (a folder written by pcreg train)") from None
     else:
         path = Path(weights)
         if not path.exists():
-            raise _Failure(f"--weights {weights}: does not exist; give a folder written by pcreg train "
-                           "or a weights.pt file")
+            raise _Failure(f"--weights {weights}: does not exist; give a shipped name ({', '.join(PRETRAINED)}), "
+                           "a folder written by pcreg train or a weights.pt file")
         folder = path if path.is_dir() else path.parent
         if (folder / CONFIG_NAME).is_file():
             reg = load(folder)
@@ -108,6 +109,10 @@ def _mtpcr_vote(voxel_size: float | None, seed: int, weights: str | None = None)
     return VotingRegistrator(*_mtpcr_and_icp(voxel_size, seed, weights))
 
 
+WEIGHTS_HELP = ("for the mtpcr methods: shipped weights by name, a folder written by pcreg train or a weights.pt "
+                "file (default: the recommended shipped weights, pcreg.registration.learned.RECOMMENDED)")
+
+
 class Method(NamedTuple):
     """One registration method of the command line (an entry of :data:`METHODS`)."""
 
@@ -123,7 +128,7 @@ METHODS: dict[str, Method] = {
                           False),
     "fpfh-ransac-open3d": Method(_fpfh_ransac_open3d, "the same pipeline with Open3D's RANSAC and ICP", False),
     "icp": Method(_icp, "local: point-to-plane ICP from --init (identity by default)", False),
-    "mtpcr": Method(_mtpcr, "learned: MT-PCR with the shipped cpu-small weights, or --weights FOLDER", True),
+    "mtpcr": Method(_mtpcr, "learned: MT-PCR with the recommended shipped weights, or --weights NAME|FOLDER", True),
     "mtpcr-icp": Method(_mtpcr_icp, "MT-PCR followed by point-to-plane ICP (a RegistrationPipeline)", True),
     "mtpcr-vote": Method(_mtpcr_vote, "MT-PCR + ICP from 8 turned starts, the pose most agree on "
                                       "(VotingRegistrator)", True),
@@ -595,8 +600,7 @@ def build_parser() -> argparse.ArgumentParser:
                           ".npz pairs); needs -o, which gets one row per pair (a failed pair: its error)")
     reg.add_argument("--quiet", action="store_true", help="no progress bar (with --pairs)")
     reg.add_argument("--method", choices=list(METHODS), default="fpfh-ransac", help="default: fpfh-ransac")
-    reg.add_argument("--weights", metavar="PATH", help="for the mtpcr methods: a folder written by pcreg train "
-                                                       "(default: the shipped cpu-small weights)")
+    reg.add_argument("--weights", metavar="NAME|PATH", help=WEIGHTS_HELP)
     reg.add_argument("--voxel-size", type=_positive_float, default=None,
                      help=f"voxel size in the clouds' units; every radius derives from it (classical methods "
                           f"default {DEFAULT_VOXEL_SIZE}; mtpcr: the model's own)")
@@ -614,8 +618,7 @@ def build_parser() -> argparse.ArgumentParser:
                         formatter_class=argparse.RawDescriptionHelpFormatter,
                         epilog=_methods_epilog() + "\n" + spec_epilog)
     ev.add_argument("--method", choices=list(METHODS), required=True, help="registration method")
-    ev.add_argument("--weights", metavar="PATH", help="for the mtpcr methods: a folder written by pcreg train "
-                                                      "(default: the shipped cpu-small weights)")
+    ev.add_argument("--weights", metavar="NAME|PATH", help=WEIGHTS_HELP)
     ev.add_argument("--data", action="append", required=True, metavar="SPEC", help=data_help)
     ev.add_argument("--voxel-size", type=_positive_float, default=None,
                     help="voxel size of the data (classical methods default 0.05; mtpcr: the model's own)")

@@ -66,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     from .metrics import rotation_error
     from .registration import ICPRegistrator, MTPCRRegistrator, RegistrationPipeline
     from .registration.classical import FPFHRansacRegistrator
+    from .registration.learned import RECOMMENDED
     from .viz import render_registration
 
     pair = load_lidar_pair()
@@ -77,13 +78,13 @@ def main(argv: list[str] | None = None) -> int:
           f"{np.linalg.norm(motion[:3, 3]):.2f} m (seed {SEED})")
 
     t0 = time.perf_counter()
-    mtpcr = RegistrationPipeline([("mtpcr", MTPCRRegistrator.from_pretrained("cpu-small", verbose=0)),
+    mtpcr = RegistrationPipeline([("mtpcr", MTPCRRegistrator.from_pretrained(verbose=0)),
                                   ("icp", ICPRegistrator(voxel_size=VOXEL))])
     learned, learned_ok = _run(
-        "MT-PCR (shipped cpu-small weights) + ICP", mtpcr, source, pair.target, T_gt,
+        f"MT-PCR (shipped {RECOMMENDED} weights) + ICP", mtpcr, source, pair.target, T_gt,
         lambda r: (("initial (identity)", np.eye(4)), ("MT-PCR", r.info["steps"]["mtpcr"].transformation),
                    ("+ ICP refinement", r.transformation)),
-        description=f"MTPCRRegistrator.from_pretrained('cpu-small'), then ICPRegistrator(voxel_size={VOXEL})")
+        description=f"MTPCRRegistrator.from_pretrained() ({RECOMMENDED!r}), then ICPRegistrator(voxel_size={VOXEL})")
     classical, classical_ok = _run(
         "classical FPFH + RANSAC + ICP", FPFHRansacRegistrator(voxel_size=VOXEL, random_state=0), source,
         pair.target, T_gt,

@@ -99,6 +99,15 @@ def test_register_runs_mtpcr_icp_with_the_shipped_weights(tmp_path, capsys):
     assert "mtpcr" in capsys.readouterr().out  # the pipeline's stage timings
 
 
+def test_mtpcr_methods_use_the_recommended_weights_or_a_shipped_name():
+    from pcreg.registration.learned import PRETRAINED, RECOMMENDED
+
+    assert cli.build_registrator("mtpcr").weights == RECOMMENDED
+    for name in PRETRAINED:
+        steps = dict(cli.build_registrator("mtpcr-icp", weights=name).steps)
+        assert steps["mtpcr"].weights == name
+
+
 @pytest.mark.parametrize("args, message", [
     (["--method", "icp", "--weights", "w"], "--weights is for the learned methods (mtpcr, mtpcr-icp, mtpcr-vote)"),
     (["--method", "mtpcr", "--weights", "no-such-folder"], "--weights no-such-folder: does not exist"),

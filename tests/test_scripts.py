@@ -46,7 +46,8 @@ def _data_or_skip():
         (["--scans", "armadillo"], "are the benchmark's test scans"),
         (["--scans", "haystack_rock"], "are the benchmark's test scans"),
         (["--scans", "lidar_pair_source"], "are in no split"),
-        (["--per-scan", "0"], "--per-scan and --synthetic must be >= 1"),
+        (["--pairs", "0"], "--pairs must be >= 1 and --synthetic >= 0"),
+        (["--synthetic", "-1"], "--pairs must be >= 1 and --synthetic >= 0"),
         (["--pose-hypotheses", "-1"], "--pose-hypotheses must be >= 0"),
     ],
 )
@@ -79,9 +80,11 @@ def test_validation_on_the_validation_split_writes_every_pair(tmp_path):
     scans = _data_or_skip()
     names = scans.scan_names("validation")
     out = tmp_path / "pairs.json"
-    proc = _run(VALIDATE, "--per-scan", "1", "--synthetic", "1", "--bands", "30-90 %", "--pairs-json", str(out))
+    proc = _run(VALIDATE, "--weights", "cpu-small", "--pairs", str(len(names)), "--synthetic", "1",
+                "--bands", "30-90 %", "--pairs-json", str(out))
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert f"| shipped cpu-small | real scans | 30-90 % | {len(names)} |" in proc.stdout
+    assert f"| cpu-small | real scans | 30-90 % | {len(names)} |" in proc.stdout
+    assert f"/ {len(names)} |" in proc.stdout.split("all bands")[1]  # the selection rule's sum
     records = json.loads(out.read_text())
     assert [(r["data"], r["band"]) for r in records] == [("real scans", "30-90 %")] * len(names) + [
         ("synthetic", "30-90 %")]
@@ -89,16 +92,20 @@ def test_validation_on_the_validation_split_writes_every_pair(tmp_path):
     assert all(r["rre"] >= 0 and r["rte_icp_voxels"] >= 0 and 0.3 <= r["overlap"] <= 0.9 for r in records)
 
 
-def test_validation_pairs_use_each_scan_in_its_unit_at_its_voxel():
+def test_validation_pairs_are_the_benchmarks_at_the_validation_seeds():
     scans = _data_or_skip()
     validate = _import_script("validate_shipped_model")
+    bench = _import_script("bench_accuracy")
     assert validate.SCAN_SETS["validation"] == validate.SCAN_SETS["held-out"] == scans.scan_names("validation")
-    groups = validate.validation_pairs(("hippo2",), 1, 1, ["10-30 %"], 60.0)
-    assert list(groups) == [("real scans", "10-30 %"), ("synthetic", "10-30 %")]
-    (pair, voxel, data_voxel), = groups[("real scans", "10-30 %")]
-    assert pair.name == "hippo2:0" and data_voxel == scans.scan_voxels("validation")["hippo2"]
-    assert voxel == max(data_voxel, 1.5 * pair.extras["voxel_size"])
-    assert 0.1 <= pair.overlap <= 0.3
+    groups = validate.validation_pairs(("hippo2",), 2, 1, [bench.ANY_ROTATION], 60.0)
+    assert list(groups) == [("real scans", bench.ANY_ROTATION), ("synthetic", bench.ANY_ROTATION)]
+    (pair, voxel, data_voxel), _ = groups[("real scans", bench.ANY_ROTATION)]
+    assert pair.name == "hippo2:0" and voxel == scans.scan_voxels("validation")["hippo2"]
+    assert data_voxel == pair.extras["voxel_size"] and 0.3 <= pair.overlap <= 0.9
+    # the test pairs of the benchmark are other pairs: other seeds
+    test_pairs = bench.make_pairs(2, 60.0, scans={"hippo2": scans.load_scan("hippo2")}, synthetic=0,
+                                  bands=(bench.ANY_ROTATION,))[("real scans", bench.ANY_ROTATION)]
+    assert not np.array_equal(test_pairs[0][0].source, pair.source)
 
 
 def test_training_pairs_come_from_the_train_split_at_each_scans_voxel():

@@ -21,7 +21,7 @@ import numpy as np
 from ..exceptions import ConvergenceWarning
 from .base import BaseRegistrator, RegistrationResult, load
 
-__all__ = ["MTPCRRegistrator", "PRETRAINED", "WEIGHTS_NAME"]
+__all__ = ["MTPCRRegistrator", "PRETRAINED", "RECOMMENDED", "WEIGHTS_NAME"]
 
 logger = logging.getLogger(__name__)
 
@@ -30,6 +30,11 @@ WEIGHTS_NAME = "weights.pt"
 
 PRETRAINED = {"cpu-small": "cpu-small"}
 """Shipped weights by name: folders under ``pcreg/weights/`` written by :meth:`MTPCRRegistrator.save`."""
+
+RECOMMENDED = "cpu-small"
+"""The shipped weights that :meth:`MTPCRRegistrator.from_pretrained` loads with no name, and the command
+line's MT-PCR methods use: those with the most MT-PCR + ICP successes on the validation pairs (the selection
+rule of ``benchmarks/real_scans.json``)."""
 
 
 class _ScaledPairs(Sequence):
@@ -260,8 +265,9 @@ class MTPCRRegistrator(BaseRegistrator):
             )
 
     @classmethod
-    def from_pretrained(cls, name: str = "cpu-small", **params: Any) -> MTPCRRegistrator:
-        """A fitted Registrator with the shipped weights ``name`` (see :data:`PRETRAINED`); ``params`` override.
+    def from_pretrained(cls, name: str = RECOMMENDED, **params: Any) -> MTPCRRegistrator:
+        """A fitted Registrator with the shipped weights ``name`` (see :data:`PRETRAINED`; default
+        :data:`RECOMMENDED`); ``params`` override.
 
         The result has ``weights=name``, so ``sklearn.base.clone(reg).fit(pairs)`` fine-tunes the shipped
         weights and ``clone(reg).fit()`` loads them again.

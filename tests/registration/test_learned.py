@@ -224,6 +224,17 @@ def test_from_pretrained_shipped(lidar_pair):
     assert same_weights(weights_of(clone(reg).fit()), weights_of(reg))  # the clone reloads the shipped weights
 
 
+def test_from_pretrained_without_a_name_loads_the_recommended_weights():
+    from pcreg.registration.learned import RECOMMENDED
+
+    assert RECOMMENDED in PRETRAINED
+    if not (_weights_folder() / PRETRAINED[RECOMMENDED] / WEIGHTS_NAME).is_file():
+        pytest.skip("the shipped weights are not in pcreg/weights")
+    reg = MTPCRRegistrator.from_pretrained(verbose=0)
+    assert reg.weights == RECOMMENDED
+    assert same_weights(weights_of(reg), weights_of(MTPCRRegistrator.from_pretrained(RECOMMENDED, verbose=0)))
+
+
 def test_fit_unsupervised_changes_weights(saved, fitted, pairs):
     reg = toy(weights=saved, recipe={"pretrain_epochs": 0})
     assert reg.fit_unsupervised([pairs[0].target, pairs[1].target], num_pairs=1) is reg
