@@ -26,30 +26,26 @@ __all__ = ["main", "METHODS", "Method", "DATA_SPECS", "TRANSFORM_COLUMNS", "buil
            "load_data"]
 
 
-DEFAULT_VOXEL_SIZE = 0.05
-"""Voxel size of the classical methods when ``--voxel-size`` is not given."""
-
-
-def _classical_voxel(voxel_size: float | None) -> float:
-    return DEFAULT_VOXEL_SIZE if voxel_size is None else voxel_size
-
+AUTO = "auto"
+"""``--voxel-size auto`` (the default of ``register`` and ``evaluate``): each pair's voxel is estimated from its
+points (:func:`pcreg.ops.estimate_voxel_size`), unless the pair carries its own ``voxel_size``."""
 
 def _fpfh_ransac(voxel_size: float | None, seed: int, weights: str | None = None):
     from .registration.classical import FPFHRansacRegistrator
 
-    return FPFHRansacRegistrator(voxel_size=_classical_voxel(voxel_size), random_state=seed)
+    return FPFHRansacRegistrator(voxel_size=voxel_size, random_state=seed)
 
 
 def _fpfh_ransac_open3d(voxel_size: float | None, seed: int, weights: str | None = None):
     from .registration.classical import FPFHRansacRegistrator
 
-    return FPFHRansacRegistrator(voxel_size=_classical_voxel(voxel_size), engine="open3d", random_state=seed)
+    return FPFHRansacRegistrator(voxel_size=voxel_size, engine="open3d", random_state=seed)
 
 
 def _icp(voxel_size: float | None, seed: int, weights: str | None = None):
     from .registration import ICPRegistrator
 
-    return ICPRegistrator(voxel_size=_classical_voxel(voxel_size))
+    return ICPRegistrator(voxel_size=voxel_size)
 
 
 def _load_mtpcr(voxel_size: float | None, seed: int, weights: str | None):
@@ -78,10 +74,7 @@ def _load_mtpcr(voxel_size: float | None, seed: int, weights: str | None):
         else:
             raise _Failure(f"--weights {weights}: a folder without {CONFIG_NAME}; give a folder written by "
                            "pcreg train or a weights.pt file")
-    params = {"random_state": seed, "verbose": 0}
-    if voxel_size is not None:
-        params["voxel_size"] = voxel_size
-    return reg.set_params(**params)
+    return reg.set_params(random_state=seed, verbose=0, voxel_size=voxel_size)
 
 
 def _mtpcr(voxel_size: float | None, seed: int, weights: str | None = None):
@@ -89,11 +82,11 @@ def _mtpcr(voxel_size: float | None, seed: int, weights: str | None = None):
 
 
 def _mtpcr_and_icp(voxel_size: float | None, seed: int, weights: str | None):
-    """MT-PCR and a point-to-plane ICP at the data's voxel (the model's own when ``voxel_size`` is None)."""
+    """MT-PCR and a point-to-plane ICP, both at ``voxel_size``."""
     from .registration import ICPRegistrator
 
     reg = _load_mtpcr(voxel_size, seed, weights)
-    return reg, ICPRegistrator(voxel_size=voxel_size if voxel_size is not None else reg._model_config().voxel_size)
+    return reg, ICPRegistrator(voxel_size=voxel_size)
 
 
 def _mtpcr_icp(voxel_size: float | None, seed: int, weights: str | None = None):
@@ -117,7 +110,7 @@ class Method(NamedTuple):
     """One registration method of the command line (an entry of :data:`METHODS`)."""
 
     factory: Callable[[float | None, int, str | None], object]
-    """``factory(voxel_size, seed, weights)`` -> a Registrator; ``voxel_size=None``: the method's default."""
+    """``factory(voxel_size, seed, weights)`` -> a Registrator; ``voxel_size``: a number or ``"auto"``."""
     description: str
     learned: bool
     """Whether ``--weights`` applies (the MT-PCR methods)."""
@@ -135,19 +128,20 @@ METHODS: dict[str, Method] = {
 }
 """Registration methods of ``pcreg register`` and ``pcreg evaluate`` (``--method``): name -> :class:`Method`.
 
-The classical methods default to ``voxel_size`` :data:`DEFAULT_VOXEL_SIZE`; the learned ones to the model's own.
+Every method defaults to ``voxel_size="auto"`` (:data:`AUTO`).
 """
 
 
-def build_registrator(method: str, voxel_size: float | None = None, seed: int = 0, weights: str | None = None):
-    """The Registrator of the command line's ``--method`` (with ``--voxel-size``, ``--seed``, ``--weights``)."""
+def build_registrator(method: str, voxel_size: float | str = AUTO, seed: int = 0, weights: str | None = None):
+    """The Registrator of the command line's ``--method`` (with ``--voxel-size``, ``--seed``, ``--weights``);
+    ``voxel_size`` a number or ``"auto"`` (None: ``"auto"``)."""
     if method not in METHODS:
         raise _Failure(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     entry = METHODS[method]
     if weights is not None and not entry.learned:
         learned = ", ".join(k for k, m in METHODS.items() if m.learned)
         raise _Failure(f"--weights is for the learned methods ({learned}), not {method!r}")
-    return entry.factory(voxel_size, seed, weights)
+    return entry.factory(AUTO if voxel_size is None else voxel_size, seed, weights)
 
 
 def _methods_epilog() -> str:
@@ -187,21 +181,27 @@ def _register_pairs(args: argparse.Namespace) -> int:
         pairs = PairFiles(args.pairs, require_pose=False)
     except (FileNotFoundError, ValueError) as exc:
         raise _Failure(f"--pairs {args.pairs}: {error_message(exc)}") from None
-    registrators: dict[float | None, Any] = {}
+    from .registration.base import using_voxel_size
+
+    registrator = build_registrator(args.method, args.voxel_size, args.seed, args.weights)
     rows, failed = [], 0
     from tqdm.auto import tqdm
 
     for i in tqdm(range(len(pairs)), desc=f"register --method {args.method}", unit="pair", disable=args.quiet):
         source_path, target_path, _ = pairs.files[i]
-        voxel = pairs.voxel_sizes[i] if pairs.voxel_sizes[i] is not None else args.voxel_size
+        voxel = pairs.voxel_sizes[i]
         row: dict[str, Any] = {"name": pairs.names[i], "source": str(source_path), "target": str(target_path),
-                               "voxel_size": "" if voxel is None else voxel}
+                               "voxel_size": voxel if voxel is not None else
+                               "" if args.voxel_size == AUTO else args.voxel_size}
         t0 = time.perf_counter()
         try:
-            if voxel not in registrators:
-                registrators[voxel] = build_registrator(args.method, voxel, args.seed, args.weights)
             pair = pairs[i]
-            result = registrators[voxel].register(pair.source, pair.target)
+            if voxel is None:
+                result = registrator.register(pair.source, pair.target)
+            else:
+                with using_voxel_size(registrator, voxel):
+                    result = registrator.register(pair.source, pair.target)
+            row["voxel_size"] = result.info.get("voxel_size", voxel)
             row.update({f"t{a}{b}": repr(float(result.transformation[a, b])) for a in range(4) for b in range(4)})
             row.update(fitness=result.fitness, inlier_rmse=result.inlier_rmse, converged=result.converged,
                        error="")
@@ -435,7 +435,7 @@ def _evaluate(args: argparse.Namespace) -> int:
                            f"{', '.join(EVALUATION_CONVENTIONS)}")
         convention = EVALUATION_CONVENTIONS[args.convention]
     registrator = build_registrator(args.method, args.voxel_size, args.seed, args.weights)
-    pairs = load_data(args.data, seed=args.seed, voxel_size=args.voxel_size)
+    pairs = load_data(args.data, seed=args.seed, voxel_size=None if args.voxel_size == AUTO else args.voxel_size)
     if convention is not None and isinstance(pairs, _ConcatPairs):  # each 3dmatch spec gets the pair list
         pairs = _ConcatPairs([convention.select(part) for part in pairs.parts])
     report = evaluate(registrator, pairs, protocol=args.protocol, rre_threshold=args.rre_threshold,
@@ -529,9 +529,10 @@ def _train(args: argparse.Namespace) -> int:
     if args.weights is not None and args.weights not in PRETRAINED and not Path(args.weights).exists():
         raise _Failure(f"--weights {args.weights}: does not exist")
     config, recipe = _train_config(args)
-    pairs = load_data(args.data, seed=args.seed, voxel_size=args.voxel_size, kitti_split="train")
+    data_voxel = None if args.voxel_size == AUTO else args.voxel_size  # of the scans: pairs; "auto": ScanPairs'
+    pairs = load_data(args.data, seed=args.seed, voxel_size=data_voxel, kitti_split="train")
     validation = None if not args.validation else load_data(args.validation, seed=args.seed + 1,
-                                                             voxel_size=args.voxel_size, kitti_split="val")
+                                                             voxel_size=data_voxel, kitti_split="val")
     from .registration.learned import MTPCRRegistrator
     from .training import init_distributed
 
@@ -572,6 +573,10 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _voxel_size(text: str) -> float | str:
+    return AUTO if text == AUTO else _positive_float(text)
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -601,9 +606,10 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--quiet", action="store_true", help="no progress bar (with --pairs)")
     reg.add_argument("--method", choices=list(METHODS), default="fpfh-ransac", help="default: fpfh-ransac")
     reg.add_argument("--weights", metavar="NAME|PATH", help=WEIGHTS_HELP)
-    reg.add_argument("--voxel-size", type=_positive_float, default=None,
-                     help=f"voxel size in the clouds' units; every radius derives from it (classical methods "
-                          f"default {DEFAULT_VOXEL_SIZE}; mtpcr: the model's own)")
+    reg.add_argument("--voxel-size", type=_voxel_size, default=AUTO,
+                     help="voxel size in the clouds' units, every radius derives from it; 'auto' (default): "
+                          "estimated for each pair from its points (pcreg.ops.estimate_voxel_size); a manifest's "
+                          "voxel_size column wins")
     reg.add_argument("--init", metavar="T.txt", help="initial 4x4 T_target_source (for icp)")
     reg.add_argument("-o", "--output", metavar="T.txt",
                      help="write the estimated 4x4 matrix here (with --pairs: the CSV of every pair's transform)")
@@ -620,8 +626,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--method", choices=list(METHODS), required=True, help="registration method")
     ev.add_argument("--weights", metavar="NAME|PATH", help=WEIGHTS_HELP)
     ev.add_argument("--data", action="append", required=True, metavar="SPEC", help=data_help)
-    ev.add_argument("--voxel-size", type=_positive_float, default=None,
-                    help="voxel size of the data (classical methods default 0.05; mtpcr: the model's own)")
+    ev.add_argument("--voxel-size", type=_voxel_size, default=AUTO,
+                    help="voxel size of the data; 'auto' (default): estimated for each pair; a pair's own "
+                         "voxel_size (ScanPairs, SyntheticScenes, pairs: files) wins, as in training")
     ev.add_argument("--protocol", help="recall protocol: 3dmatch, 3dlomatch, kitti, eth, eth-0.3m-2deg, ... "
                                        "(default RRE < 15 deg and RTE < 0.3)")
     ev.add_argument("--rre-threshold", type=_positive_float, help="degrees; replaces the protocol's")
@@ -653,8 +660,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", required=True, metavar="FOLDER", help="where to save the fitted Registrator")
     tr.add_argument("--epochs", type=_non_negative_int, default=None, help="training epochs (default: the recipe's)")
     tr.add_argument("--lr", type=_positive_float, default=None, help="AdamW learning rate (default: the recipe's)")
-    tr.add_argument("--voxel-size", type=_positive_float, default=None,
-                    help="voxel size of the data (default: each pair's own, else the model's)")
+    tr.add_argument("--voxel-size", type=_voxel_size, default=None,
+                    help="voxel size of the data, or 'auto' (estimated per pair); default: each pair's own, else "
+                         "the model's")
     tr.add_argument("--max-points", type=_positive_int, default=None,
                     help="override the config's backbone.max_points per cloud (small values train fast)")
     tr.add_argument("--max-steps-per-epoch", type=_positive_int, default=None, help="cap on pairs per epoch")

@@ -165,5 +165,8 @@ def test_build_registrator_bad_inputs():
         cli.build_registrator("magic")
     with pytest.raises(cli._Failure, match="--weights is for the learned methods"):
         cli.build_registrator("fpfh-ransac", weights="w")
-    reg = cli.build_registrator("icp", None)
-    assert reg.voxel_size == cli.DEFAULT_VOXEL_SIZE
+    assert cli.build_registrator("icp", None).voxel_size == "auto"
+    for method in cli.METHODS:  # every method, and every step of it, estimates the voxel per pair by default
+        params = cli.build_registrator(method).get_params(deep=True)
+        voxels = {k: v for k, v in params.items() if k.split("__")[-1] == "voxel_size" and "config__" not in k}
+        assert voxels and set(voxels.values()) == {"auto"}, (method, voxels)

@@ -1,6 +1,7 @@
 """Point cloud operators for KPConv-style pipelines: grid subsampling (and :func:`downsample`, which also
 keeps one representative input point per voxel), radius and k-nearest neighbours (and :class:`KDTree`, a
-reusable index), normals, and neighbour-limit calibration. Numba kernels, numpy or torch in, the same kind out.
+reusable index), normals, neighbour-limit calibration, and a voxel size estimated from the data
+(:func:`estimate_voxel_size`). Numba kernels, numpy or torch in, the same kind out.
 
 Every function but :func:`downsample` accepts a single cloud or a *packed batch* (clouds concatenated along
 the first axis with a ``lengths`` array of their sizes); neighbourhoods and voxels never mix clouds, and indices are
@@ -24,6 +25,7 @@ from .calibration import calibrate_neighbor_limits
 from .neighbors import KDTree, Neighbors, knn, radius_neighbors
 from .normals import estimate_normals
 from .subsample import Subsampled, downsample, grid_subsample
+from .voxel import estimate_voxel_size
 
 __all__ = [
     "KDTree",
@@ -32,6 +34,7 @@ __all__ = [
     "calibrate_neighbor_limits",
     "downsample",
     "estimate_normals",
+    "estimate_voxel_size",
     "grid_subsample",
     "knn",
     "radius_neighbors",

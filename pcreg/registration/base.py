@@ -35,7 +35,8 @@ from ..config import ConfigSection
 from ..exceptions import NotFittedError
 from ..validation import check_points, check_transform
 
-__all__ = ["BaseRegistrator", "RegistrationResult", "as_points", "load"]
+__all__ = ["AUTO", "BaseRegistrator", "RegistrationResult", "as_points", "check_voxel_size", "load",
+           "resolve_voxel_size", "using_voxel_size"]
 
 CONFIG_NAME = "config.json"
 DEFAULT_RRE_THRESHOLD = 15.0
@@ -425,6 +426,63 @@ def _with_info(result: RegistrationResult, **updates: Any) -> RegistrationResult
     info.update(updates)
     return RegistrationResult(result.transformation, result.fitness, result.inlier_rmse,
                               result.correspondences, result.converged, info)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Voxel sizes: a number, "auto" (estimated from each pair) or None
+# ---------------------------------------------------------------------------------------------------------
+
+AUTO = "auto"
+"""``voxel_size=AUTO``: each pair's voxel is :func:`pcreg.ops.estimate_voxel_size` of its source and target."""
+
+
+def check_voxel_size(value: Any, name: str = "voxel_size", *, allow_none: bool = True) -> Any:
+    """``value`` if it is a positive number, ``"auto"`` or (with ``allow_none``) None; else a clear error."""
+    from ..validation import check_scalar
+
+    if isinstance(value, str):
+        if value != AUTO:
+            choices = f"a positive number, {AUTO!r} or None" if allow_none else f"a positive number or {AUTO!r}"
+            raise ValueError(f"{name} must be {choices}, got {value!r}")
+        return value
+    if value is None and not allow_none:
+        raise ValueError(f"{name} must be a positive number or {AUTO!r}, got None")
+    return check_scalar(value, name, min=0.0, include_min=False, allow_none=allow_none)
+
+
+def resolve_voxel_size(voxel_size: Any, source: Any, target: Any) -> float | None:
+    """The voxel of one pair: ``voxel_size`` as a float (None stays None), or, for ``"auto"``, the estimate of
+    :func:`pcreg.ops.estimate_voxel_size` on ``source`` and ``target`` ((N, 3) and (M, 3) arrays)."""
+    if isinstance(voxel_size, str) and voxel_size == AUTO:
+        from ..ops import estimate_voxel_size
+
+        return estimate_voxel_size(source, target)
+    return None if voxel_size is None else float(voxel_size)
+
+
+class using_voxel_size:  # noqa: N801 - a context manager, used like a function
+    """``with using_voxel_size(reg, v):`` sets the ``voxel_size`` of ``reg`` and of every Registrator it holds
+    (pipeline steps, a voting's registrator and refiner) to ``v``, and restores them on exit: how a pair's own
+    ``extras["voxel_size"]`` is applied, as training applies it. The network configuration's voxel of a
+    learned model is not a ``voxel_size`` parameter and stays as it is."""
+
+    def __init__(self, registrator: BaseRegistrator, voxel_size: float) -> None:
+        self.registrator, self.voxel_size = registrator, check_voxel_size(voxel_size, allow_none=False)
+        self._saved: list[tuple[BaseRegistrator, Any]] = []
+
+    def __enter__(self) -> BaseRegistrator:
+        def owners(reg: BaseRegistrator) -> list[BaseRegistrator]:
+            own = [reg] if "voxel_size" in reg._get_param_names() else []
+            return own + [o for sub in reg._sub_registrators().values() for o in owners(sub)]
+
+        self._saved = [(reg, reg.voxel_size) for reg in owners(self.registrator)]
+        for reg, _ in self._saved:
+            reg.voxel_size = self.voxel_size
+        return self.registrator
+
+    def __exit__(self, *exc: Any) -> None:
+        for reg, value in self._saved:
+            reg.voxel_size = value
 
 
 # ---------------------------------------------------------------------------------------------------------

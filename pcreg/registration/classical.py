@@ -5,7 +5,7 @@
   refinement; pcreg's own solvers or Open3D's (``engine``), for comparison in one run.
 
 Every radius derives from one ``voxel_size`` (the scale of the data after voxel downsampling), with
-documented multipliers.
+documented multipliers; ``voxel_size="auto"`` estimates it for each pair (:func:`pcreg.ops.estimate_voxel_size`).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import numpy as np
 
 from ..exceptions import ConvergenceWarning
 from ..validation import check_bool, check_option, check_random_state, check_scalar
-from .base import BaseRegistrator, RegistrationResult
+from .base import AUTO, BaseRegistrator, RegistrationResult, check_voxel_size, resolve_voxel_size
 
 __all__ = ["FPFHRansacRegistrator", "ICPRegistrator", "downsample"]
 
@@ -44,7 +44,8 @@ class ICPRegistrator(BaseRegistrator):
     :class:`~pcreg.registration.RegistrationPipeline`).
 
     Args:
-        voxel_size: downsample both clouds to this voxel size first (None: use them as given).
+        voxel_size: downsample both clouds to this voxel size first; ``"auto"``: estimated for each pair
+            (:func:`pcreg.ops.estimate_voxel_size`, reported in ``info["voxel_size"]``); None: use them as given.
         method: ``"point_to_plane"`` (default; faster convergence on surfaces) or ``"point_to_point"``.
         max_correspondence_distance: pairs farther apart are ignored; default ``2 * voxel_size``
             (required when ``voxel_size`` is None).
@@ -70,7 +71,7 @@ class ICPRegistrator(BaseRegistrator):
     def __init__(
         self,
         *,
-        voxel_size: float | None = None,
+        voxel_size: float | str | None = None,
         method: str = "point_to_plane",
         max_correspondence_distance: float | None = None,
         max_iterations: int = 50,
@@ -87,7 +88,7 @@ class ICPRegistrator(BaseRegistrator):
         self.verbose = verbose
 
     def _validate_params(self) -> None:
-        check_scalar(self.voxel_size, "voxel_size", min=0, include_min=False, allow_none=True)
+        check_voxel_size(self.voxel_size)
         check_option(self.method, "method", ("point_to_plane", "point_to_point"))
         check_scalar(self.max_correspondence_distance, "max_correspondence_distance", min=0, include_min=False,
                      allow_none=True)
@@ -98,27 +99,27 @@ class ICPRegistrator(BaseRegistrator):
         check_scalar(self.normals_k, "normals_k", kind=int, min=3)
         check_scalar(self.verbose, "verbose", kind=int, min=0)
 
-    @property
-    def _distance(self) -> float:
+    def _distance(self, voxel: float | None) -> float:
         if self.max_correspondence_distance is not None:
             return float(self.max_correspondence_distance)
-        return 2.0 * float(self.voxel_size)
+        return 2.0 * float(voxel)
 
     def _register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None) -> RegistrationResult:
         from ..ops import downsample
         from ..solvers import icp
 
         t0 = time.perf_counter()
-        src, src_ids = downsample(source, self.voxel_size)
-        tgt, tgt_ids = downsample(target, self.voxel_size)
+        voxel = resolve_voxel_size(self.voxel_size, source, target)
+        src, src_ids = downsample(source, voxel)
+        tgt, tgt_ids = downsample(target, voxel)
         t1 = time.perf_counter()
-        res = icp(src, tgt, init, method=self.method, max_correspondence_distance=self._distance,
+        res = icp(src, tgt, init, method=self.method, max_correspondence_distance=self._distance(voxel),
                   max_iterations=self.max_iterations, tolerance=self.tolerance, normals_k=self.normals_k)
         t2 = time.perf_counter()
         corr = np.asarray(res.correspondences, dtype=np.int64).reshape(-1, 2)
         corr = np.stack([src_ids[corr[:, 0]], tgt_ids[corr[:, 1]]], axis=1) if len(corr) else corr
         info = {"timings": {"downsample": t1 - t0, "icp": t2 - t1}, "num_iterations": res.num_iterations,
-                "num_source_points": len(src), "num_target_points": len(tgt)}
+                "voxel_size": voxel, "num_source_points": len(src), "num_target_points": len(tgt)}
         return RegistrationResult(res.transformation, res.fitness, res.inlier_rmse, corr, res.converged, info)
 
 
@@ -138,8 +139,6 @@ FPFH_RANSAC_DEFAULTS = {
     "distance_threshold": 1.5,
     "icp_distance": 1.0,
 }
-#: ``voxel_size=None``: the larger bounding-box diagonal of the two clouds divided by this.
-AUTO_VOXEL_DIVISOR = 100.0
 
 
 class _Recorder(warnings.catch_warnings):
@@ -180,8 +179,9 @@ class FPFHRansacRegistrator(BaseRegistrator):
     6. **icp** (``refine="icp"``): point-to-plane ICP (:func:`pcreg.solvers.icp`) on the downsampled
        clouds, pairs within ``icp_distance``, the target normals of step 2.
 
-    Every radius derives from ``voxel_size`` (None: the larger bounding-box diagonal of the two clouds
-    divided by 100, chosen per pair and reported in ``info["voxel_size"]``):
+    Every radius derives from ``voxel_size`` (``"auto"``, the default: estimated for each pair from its
+    points' spacing and extent by :func:`pcreg.ops.estimate_voxel_size`; the value used is in
+    ``info["voxel_size"]``):
 
     | parameter | default | why |
     |---|---|---|
@@ -216,7 +216,7 @@ class FPFHRansacRegistrator(BaseRegistrator):
     number of threads (``None`` draws fresh entropy on each call).
 
     Args:
-        voxel_size: voxel edge of the downsampling, in the clouds' units (> 0), or None (see above).
+        voxel_size: voxel edge of the downsampling, in the clouds' units (> 0), or ``"auto"`` (see above).
         engine: ``"pcreg"`` (pcreg's RANSAC and ICP) or ``"open3d"`` (Open3D's).
         normal_radius: normal neighbourhood radius; None for ``2 * voxel_size``.
         normal_max_nn: most neighbours of a normal (>= 3).
@@ -255,7 +255,7 @@ class FPFHRansacRegistrator(BaseRegistrator):
 
     def __init__(
         self,
-        voxel_size: float | None = None,
+        voxel_size: float | str = AUTO,
         *,
         engine: str = "pcreg",
         normal_radius: float | None = None,
@@ -294,7 +294,7 @@ class FPFHRansacRegistrator(BaseRegistrator):
 
     def _validate_params(self) -> None:
         positive = {"min": 0.0, "include_min": False, "allow_none": True}
-        check_scalar(self.voxel_size, "voxel_size", **positive)
+        check_voxel_size(self.voxel_size, allow_none=False)
         check_option(self.engine, "engine", _ENGINES)
         for name in ("normal_radius", "feature_radius", "distance_threshold", "icp_distance"):
             check_scalar(getattr(self, name), name, **positive)
@@ -314,15 +314,6 @@ class FPFHRansacRegistrator(BaseRegistrator):
         value = getattr(self, name)
         return float(value) if value is not None else FPFH_RANSAC_DEFAULTS[name] * voxel
 
-    def _voxel(self, source: np.ndarray, target: np.ndarray) -> float:
-        if self.voxel_size is not None:
-            return float(self.voxel_size)
-        diag = max(float(np.linalg.norm(p.max(axis=0) - p.min(axis=0))) for p in (source, target))
-        if diag <= 0.0:
-            raise ValueError("voxel_size=None derives the voxel from the clouds' extent, but both are single "
-                             "points; pass voxel_size")
-        return diag / AUTO_VOXEL_DIVISOR
-
     # -- registration ------------------------------------------------------------------------------------
 
     def _register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None) -> RegistrationResult:
@@ -330,9 +321,9 @@ class FPFHRansacRegistrator(BaseRegistrator):
         from ..ops import downsample
 
         timings = dict.fromkeys(_STAGES, 0.0)
+        voxel = resolve_voxel_size(self.voxel_size, source, target)  # of the given clouds, before init
         if init is not None:
             source = source @ init[:3, :3].T + init[:3, 3]
-        voxel = self._voxel(source, target)
 
         t0 = time.perf_counter()
         src, src_ids = downsample(source, voxel)

@@ -47,8 +47,9 @@ import numpy as np
 
 from ..data.threedmatch import THREEDMATCH_PAIR_LISTS, ThreeDMatchPairs
 from ..exceptions import describe_error
-from ..validation import check_scalar, check_transform
-from .base import DEFAULT_RRE_THRESHOLD, DEFAULT_RTE_THRESHOLD, BaseRegistrator, RegistrationResult, _pair_arrays, as_points
+from ..validation import check_bool, check_scalar, check_transform
+from .base import (DEFAULT_RRE_THRESHOLD, DEFAULT_RTE_THRESHOLD, BaseRegistrator, RegistrationResult, _pair_arrays,
+                   as_points, using_voxel_size)
 
 __all__ = [
     "evaluate",
@@ -470,6 +471,10 @@ def _is_3dlomatch(pairs: Any) -> bool:
     return isinstance(pairs, ThreeDMatchPairs) and pairs.benchmark_name == "3DLoMatch"
 
 
+def _float_or_none(value: Any) -> float | None:
+    return None if value is None else float(value)
+
+
 def _record_head(i: int, pair: Any, extras: dict) -> dict[str, Any]:
     return {"index": i, "name": str(getattr(pair, "name", "") or f"pair {i}"),
             "scene": extras["scene"] if isinstance(extras.get("scene"), str) else ""}
@@ -526,6 +531,7 @@ def evaluate(
     fmr_threshold: float | None = None,
     convention: str | EvaluationConvention | None = None,
     method: str | None = None,
+    pair_voxel_size: bool = True,
     verbose: int = 0,
 ) -> EvaluationReport:
     """Register every pair, time it, and compute RR, RRE/RTE, IR@n, FMR, PIR/PMR, time and failures.
@@ -557,6 +563,11 @@ def evaluate(
             3DLoMatch pairs) and narrows :class:`~pcreg.data.ThreeDMatchPairs` to its pair list
             (:meth:`EvaluationConvention.select`); other pair sequences are scored as given.
         method: the name shown in the report (default: the Registrator's ``repr``).
+        pair_voxel_size: a pair with ``extras["voxel_size"]`` (:class:`~pcreg.data.ScanPairs`,
+            :class:`~pcreg.data.SyntheticScenes`, :class:`~pcreg.data.PairFiles` with a voxel) is registered at
+            that voxel: every ``voxel_size`` of ``registrator`` and of the Registrators it holds is set to it
+            for that pair (:func:`~pcreg.registration.base.using_voxel_size`), as training scales each pair
+            by it. False: the Registrator's own ``voxel_size`` for every pair.
         verbose: 0 silent; > 0 a tqdm progress bar.
 
     Returns:
@@ -609,6 +620,7 @@ def evaluate(
     fmr_threshold = check_scalar(FMR_THRESHOLD if fmr_threshold is None else fmr_threshold, "fmr_threshold",
                                  min=0.0, max=1.0, include_min=False)
     verbose = check_scalar(verbose, "verbose", kind=int, min=0)
+    check_bool(pair_voxel_size, "pair_voxel_size")
     if method is not None and not isinstance(method, str):
         raise TypeError(f"method must be a str (a name for the report) or None, got {type(method).__name__}")
     if protocol is None and rre_threshold is None and rte_threshold is None:
@@ -647,11 +659,17 @@ def evaluate(
                 f"(the gt.info matrix); pairs[{i}] has none: use ThreeDMatchPairs with the benchmark's gt.info "
                 "files, or a threshold protocol (e.g. rre_threshold=15, rte_threshold=0.3)"
             )
+        voxel = extras.get("voxel_size") if pair_voxel_size else None
         t0 = time.perf_counter()
         try:
-            result = registrator.register(src, tgt)
+            if voxel is None:
+                result = registrator.register(src, tgt)
+            else:
+                with using_voxel_size(registrator, float(voxel)):
+                    result = registrator.register(src, tgt)
         except Exception as exc:  # one pair that cannot be registered must not end the evaluation
-            records.append(_error_record(i, pair, extras, exc, time.perf_counter() - t0, counts))
+            records.append({**_error_record(i, pair, extras, exc, time.perf_counter() - t0, counts),
+                            "voxel_size": _float_or_none(voxel)})
             T_est.append(np.eye(4))  # scored as a failure through `failed`, whatever it is
             T_gt.append(T)
             infos.append(extras.get("info"))
@@ -679,6 +697,7 @@ def evaluate(
             "converged": bool(result.converged),
             "time": seconds,
             "fitness": float(result.fitness),
+            "voxel_size": _float_or_none(result.info.get("voxel_size", voxel)),
             "num_correspondences": int(len(p)),
             "inlier_ratio": irs,
             "num_coarse_correspondences": int(n_coarse),

@@ -19,7 +19,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ..exceptions import ConvergenceWarning
-from .base import BaseRegistrator, RegistrationResult, load
+from .base import BaseRegistrator, RegistrationResult, check_voxel_size, load, resolve_voxel_size
 
 __all__ = ["MTPCRRegistrator", "PRETRAINED", "RECOMMENDED", "WEIGHTS_NAME"]
 
@@ -58,7 +58,8 @@ class _ScaledPairs(Sequence):
             src, tgt, *rest = pair
             pair = RegistrationPair(np.asarray(src, dtype=np.float64), np.asarray(tgt, dtype=np.float64),
                                     rest[0] if rest else None)
-        voxel = float(pair.extras.get("voxel_size", self.data_voxel))
+        voxel = pair.extras.get("voxel_size")
+        voxel = resolve_voxel_size(self.data_voxel, pair.source, pair.target) if voxel is None else float(voxel)
         s = self.model_voxel / voxel
         T = None
         if pair.T_target_source is not None:
@@ -82,7 +83,9 @@ class MTPCRRegistrator(BaseRegistrator):
             when that is a preset name, else ``TrainingRecipe()``.
         weights: a weights file (``weights.pt``), a saved MTPCRRegistrator folder, or a :data:`PRETRAINED`
             name; loaded by ``fit`` (as the starting point when training data is given).
-        voxel_size: voxel size of the user's data, in its unit (None: the model's own).
+        voxel_size: voxel size of the user's data, in its unit; ``"auto"``: estimated for each pair
+            (:func:`pcreg.ops.estimate_voxel_size`, reported in ``info["voxel_size"]``); None: the model's own
+            (the data is in the network's unit already). Training pairs with ``extras["voxel_size"]`` use theirs.
         checkpoint_dir: folder of the training checkpoint (needed for ``fit(..., resume=True)``).
         checkpoint_every: steps between checkpoints.
         max_time: stop training after this many seconds (with a checkpoint); resume later.
@@ -130,7 +133,7 @@ class MTPCRRegistrator(BaseRegistrator):
         weights: str | os.PathLike | None = None,
         *,
         recipe: Any = None,
-        voxel_size: float | None = None,
+        voxel_size: float | str | None = None,
         checkpoint_dir: str | os.PathLike | None = None,
         checkpoint_every: int = 200,
         max_time: float | None = None,
@@ -208,7 +211,7 @@ class MTPCRRegistrator(BaseRegistrator):
 
         self._model_config()
         self._training_recipe()
-        check_scalar(self.voxel_size, "voxel_size", min=0.0, include_min=False, allow_none=True)
+        check_voxel_size(self.voxel_size)
         if not isinstance(self.device, str) or not (self.device in ("auto", "cpu", "cuda")
                                                      or self.device.startswith("cuda:")):
             raise ValueError(f"device must be 'auto', 'cpu', 'cuda' or 'cuda:<index>', got {self.device!r}")
@@ -225,11 +228,10 @@ class MTPCRRegistrator(BaseRegistrator):
             raise ValueError(f"device={self.device!r} but CUDA is not available here; use device='cpu' or 'auto'")
         return torch.device(self.device)
 
-    @property
-    def _scale(self) -> float:
-        """Factor from the user's units to the network's."""
-        cfg = self._model_config()
-        return 1.0 if self.voxel_size is None else cfg.voxel_size / float(self.voxel_size)
+    def _data_voxel(self, source: np.ndarray, target: np.ndarray) -> float:
+        """The voxel of the pair in the user's unit (``voxel_size``, its estimate, or the model's own)."""
+        voxel = resolve_voxel_size(self.voxel_size, source, target)
+        return self._model_config().voxel_size if voxel is None else voxel
 
     # -- building and loading --------------------------------------------------------------------------------
 
@@ -332,7 +334,7 @@ class MTPCRRegistrator(BaseRegistrator):
         from ..data import AUGMENTATION_PRESETS, AugmentedPairs
 
         cfg = self._model_config()
-        data_voxel = cfg.voxel_size if self.voxel_size is None else float(self.voxel_size)
+        data_voxel = cfg.voxel_size if self.voxel_size is None else self.voxel_size  # "auto": per pair
         augmentation = self._training_recipe().augmentation
         if augment and augmentation is not None:
             pairs = AugmentedPairs(pairs, AUGMENTATION_PRESETS[augmentation], random_state=self.random_state)
@@ -406,7 +408,14 @@ class MTPCRRegistrator(BaseRegistrator):
 
         self._validate_params()
         cfg = self._model_config()
-        voxel = cfg.voxel_size if self.voxel_size is None else float(self.voxel_size)
+        if isinstance(self.voxel_size, str):  # "auto": one voxel for every cloud, the coarsest estimate
+            from ..ops import estimate_voxel_size
+
+            arrays = list(clouds.values()) if isinstance(clouds, dict) else \
+                [clouds] if np.ndim(clouds) == 2 and not isinstance(clouds, (list, tuple)) else list(clouds)
+            voxel = estimate_voxel_size(*arrays)
+        else:
+            voxel = cfg.voxel_size if self.voxel_size is None else float(self.voxel_size)
         pairs = ScanPairs(clouds, num_pairs=num_pairs, overlap_range=overlap_range, voxel_size=voxel,
                           random_state=self.random_state)
         current = getattr(self, "model_", None)
@@ -429,9 +438,10 @@ class MTPCRRegistrator(BaseRegistrator):
         import torch
 
         model = self._current_model()
-        s = self._scale
-        src = source if init is None else source @ init[:3, :3].T + init[:3, 3]
         t0 = time.perf_counter()
+        voxel = self._data_voxel(source, target)  # of the given clouds, before init
+        s = model.config.voxel_size / voxel  # from the user's unit to the network's
+        src = source if init is None else source @ init[:3, :3].T + init[:3, 3]
         with torch.no_grad():
             inputs = model.preprocess(src * s, target * s, random_state=self.random_state)
             t1 = time.perf_counter()
@@ -450,10 +460,11 @@ class MTPCRRegistrator(BaseRegistrator):
             "coarse_correspondences": {"source": to_np(out.source_nodes[out.coarse_correspondences[:, 1]]),
                                        "target": to_np(out.target_nodes[out.coarse_correspondences[:, 0]])},
             **out.info,
+            "voxel_size": voxel,
         }
         from ..metrics import evaluate_registration
 
-        fitness, rmse, _ = evaluate_registration(source, target, T, 2.0 * (self.voxel_size or model.config.voxel_size))
+        fitness, rmse, _ = evaluate_registration(source, target, T, 2.0 * voxel)
         if not out.converged:
             warnings.warn("MT-PCR found too few or degenerate correspondences; the pose is unreliable",
                           ConvergenceWarning, stacklevel=3)

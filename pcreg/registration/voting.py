@@ -10,7 +10,7 @@ import numpy as np
 
 from ..geometry import axis_angle_to_rotation, invert_transform, make_transform, rotation_angle
 from ..validation import check_bool, check_scalar
-from .base import BaseRegistrator, RegistrationResult
+from .base import BaseRegistrator, RegistrationResult, check_voxel_size, resolve_voxel_size
 
 __all__ = ["VotingRegistrator", "pose_agreement"]
 
@@ -108,14 +108,17 @@ class VotingRegistrator(BaseRegistrator):
         check_scalar(self.rotation_tolerance, "rotation_tolerance", min=0.0, include_min=False)
         self._tolerance()
 
-    def _tolerance(self) -> float:
+    def _tolerance(self, source: np.ndarray | None = None, target: np.ndarray | None = None) -> float | None:
+        """The translation tolerance for the pair ``source``, ``target``: the refiner's ``voxel_size`` when
+        None (``"auto"``: the pair's estimate). Without a pair it only validates (and returns None)."""
         if self.translation_tolerance is not None:
             return check_scalar(self.translation_tolerance, "translation_tolerance", min=0.0, include_min=False)
         voxel = getattr(self.refiner, "voxel_size", None)
         if voxel is None:
             raise ValueError("translation_tolerance is None and the refiner has no voxel_size to take it from: "
                              "pass translation_tolerance (a length in the clouds' units, e.g. one voxel)")
-        return check_scalar(voxel, "refiner.voxel_size", min=0.0, include_min=False)
+        check_voxel_size(voxel, "refiner.voxel_size", allow_none=False)
+        return None if source is None else resolve_voxel_size(voxel, source, target)
 
     def view_names(self) -> list[str]:
         """The views' names, in the order they run: ``"given"``, ``"x+"``, ``"x-"``, ..., ``"swap"``."""
@@ -127,7 +130,7 @@ class VotingRegistrator(BaseRegistrator):
     def _register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None) -> RegistrationResult:
         from ..metrics import evaluate_registration
 
-        tolerance = self._tolerance()
+        tolerance = self._tolerance(source, target)
         start = np.eye(4) if init is None else init
         centroid = source.mean(axis=0) @ start[:3, :3].T + start[:3, 3]
         t0 = time.perf_counter()

@@ -126,13 +126,37 @@ def test_init_is_composed(moved_pair, results):
     assert rre < 2.0 and rte < 0.3
 
 
-def test_auto_voxel_size(moved_pair):
+def test_auto_voxel_size_is_the_default_and_registers(moved_pair):
+    from pcreg.ops import estimate_voxel_size
+
     source, target, gt = moved_pair
     res = FPFHRansacRegistrator(random_state=0).register(source, target)
-    diag = max(np.linalg.norm(p.max(0) - p.min(0)) for p in (source, target))
-    assert res.info["voxel_size"] == pytest.approx(diag / 100)
+    assert FPFHRansacRegistrator().voxel_size == "auto"
+    assert res.info["voxel_size"] == estimate_voxel_size(source, target)
     rre, rte = _errors(res.transformation, gt)
     assert res.converged and rre < 2.0 and rte < 0.3, (rre, rte)
+    # in millimetres, the same registration: the estimate follows the unit
+    res_mm = FPFHRansacRegistrator(random_state=0).register(source * 1000, target * 1000)
+    assert res_mm.info["voxel_size"] == pytest.approx(1000 * res.info["voxel_size"], rel=0.02)
+    rre_mm, _ = _errors(res_mm.transformation, gt)
+    assert rre_mm < 2.0
+
+
+def test_icp_auto_voxel_size_reports_it(moved_pair):
+    source, target, gt = moved_pair
+    res = ICPRegistrator(voxel_size="auto").register(source, target, init=gt)
+    assert res.info["voxel_size"] > 0 and res.converged
+
+
+@pytest.mark.parametrize("reg, match", [
+    (lambda: FPFHRansacRegistrator(voxel_size=None), "voxel_size must be a positive number or 'auto', got None"),
+    (lambda: FPFHRansacRegistrator(voxel_size="automatic"), "voxel_size must be a positive number or 'auto', got 'automatic'"),
+    (lambda: ICPRegistrator(voxel_size="big"), "voxel_size must be a positive number, 'auto' or None"),
+    (lambda: ICPRegistrator(voxel_size=-1.0), "voxel_size"),
+])
+def test_bad_voxel_size_is_named(reg, match, moved_pair):
+    with pytest.raises(ValueError, match=match):
+        reg().register(moved_pair[0], moved_pair[1])
 
 
 # -------------------------------------------------------------------------------------------------------
@@ -271,7 +295,7 @@ def test_register_bad_inputs(lidar_pair, source, init, exc, match):
     [
         ({"engine": "sklearn"}, ValueError, "engine must be one of 'pcreg', 'open3d'; got 'sklearn'"),
         ({"voxel_size": -0.1}, ValueError, "voxel_size must be > 0"),
-        ({"voxel_size": "1"}, TypeError, "voxel_size must be a real number"),
+        ({"voxel_size": "1"}, ValueError, "voxel_size must be a positive number or 'auto', got '1'"),
         ({"refine": "gicp"}, ValueError, "refine must be one of 'icp', None; got 'gicp'"),
         ({"feature_radius": 0.0}, ValueError, "feature_radius must be > 0"),
         ({"normal_radius": -1.0}, ValueError, "normal_radius must be > 0"),

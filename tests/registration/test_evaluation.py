@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from pcreg.data import RegistrationPair
+from pcreg.ops import estimate_voxel_size
 from pcreg.registration import BaseRegistrator, ICPRegistrator, RegistrationPipeline, RegistrationResult
 from pcreg.registration.evaluation import (
     DEFAULT_NUM_CORRESPONDENCES,
@@ -387,3 +388,22 @@ def test_failed_flags_in_the_recall_metrics():
     assert pose_error_summary(T, T, rte_threshold=0.3, failed=failed).num_successes == 2
     with pytest.raises(ValueError, match=r"failed must be a bool array of shape \(B,\) = \(3,\)"):
         registration_recall(T, T, rte_threshold=0.3, failed=[0, 1, 0])
+
+
+def test_a_pairs_own_voxel_size_is_used_for_that_pair_and_then_restored():
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-1, 1, (400, 3))
+    T = np.eye(4)
+    T[:3, 3] = [0.02, 0.0, 0.01]
+    moved = pts @ T[:3, :3].T + T[:3, 3]
+    pairs = [RegistrationPair(pts, moved, T, name="own", extras={"voxel_size": 0.2}),
+             RegistrationPair(pts, moved, T, name="plain")]
+    icp = ICPRegistrator(voxel_size=0.05)
+    pipe = RegistrationPipeline([("a", icp), ("b", ICPRegistrator(voxel_size="auto"))])
+    report = evaluate(pipe, pairs)
+    assert [r["voxel_size"] for r in report.records] == [0.2, pytest.approx(estimate_voxel_size(pts, moved))]
+    assert icp.voxel_size == 0.05 and pipe.steps[1][1].voxel_size == "auto"  # restored
+    off = evaluate(ICPRegistrator(voxel_size=0.05), pairs, pair_voxel_size=False)
+    assert [r["voxel_size"] for r in off.records] == [0.05, 0.05]
+    with pytest.raises(TypeError, match="pair_voxel_size must be True or False"):
+        evaluate(icp, pairs, pair_voxel_size="yes")

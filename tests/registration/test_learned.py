@@ -245,7 +245,7 @@ def test_fit_unsupervised_changes_weights(saved, fitted, pairs):
 
 @pytest.mark.parametrize("param, value, exc", [
     ("device", "tpu", ValueError), ("device", 0, ValueError), ("recipe", {"augmentation": "strong"}, ValueError),
-    ("voxel_size", -1.0, ValueError), ("voxel_size", "2cm", TypeError), ("recipe", {"epochs": -2}, ValueError),
+    ("voxel_size", -1.0, ValueError), ("voxel_size", "2cm", ValueError), ("recipe", {"epochs": -2}, ValueError),
     ("random_state", -1, ValueError), ("config", "tiny", ValueError), ("config", 3, TypeError),
     ("recipe", 3, TypeError),
 ])

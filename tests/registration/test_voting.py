@@ -142,7 +142,11 @@ def test_a_refiner_refines_every_view(pair):
 
 def test_translation_tolerance_defaults_to_the_refiner_voxel(pair):
     source, target, T = pair
-    assert VotingRegistrator(Scripted(T), ICPRegistrator(voxel_size=0.05))._tolerance() == 0.05
+    assert VotingRegistrator(Scripted(T), ICPRegistrator(voxel_size=0.05))._tolerance(source, target) == 0.05
+    auto = VotingRegistrator(Scripted(T), ICPRegistrator(voxel_size="auto"))
+    from pcreg.ops import estimate_voxel_size
+
+    assert auto._tolerance(source, target) == estimate_voxel_size(source, target)
     with pytest.raises(ValueError, match="translation_tolerance is None and the refiner has no voxel_size"):
         VotingRegistrator(Scripted(T)).register(source, target)
     with pytest.raises(ValueError, match="translation_tolerance is None and the refiner has no voxel_size"):
