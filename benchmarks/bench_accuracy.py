@@ -72,16 +72,20 @@ RRE_MAX, RTE_MAX_VOXELS = 15.0, 12.0
 SCAN_SEED, SYNTHETIC_SEED = 100, 200
 METHODS = ("open3d", "pcreg", "mtpcr", "mtpcr-icp", "mtpcr-ransac", "mtpcr-ransac-icp")
 VOTE = "mtpcr-vote"
+AUTO_VOXEL = {"pcreg-auto": "pcreg", "mtpcr-auto": "mtpcr", "mtpcr-icp-auto": "mtpcr-icp"}
+"""--auto-voxel: rows with ``voxel_size="auto"`` -> the same method at the scan's tuned voxel."""
 LEARNED = ("mtpcr", "mtpcr-icp", "mtpcr-ransac", "mtpcr-ransac-icp", VOTE)
 CLASSICAL = ("open3d", "pcreg")
 LABEL = {"open3d": "Open3D FPFH+RANSAC+ICP", "pcreg": "pcreg FPFH+RANSAC+ICP", "mtpcr": "MT-PCR",
          "mtpcr-icp": "MT-PCR + ICP", "mtpcr-ransac": "MT-PCR + RANSAC", "mtpcr-ransac-icp": "MT-PCR + RANSAC + ICP",
-         VOTE: "MT-PCR + ICP, voting"}
+         VOTE: "MT-PCR + ICP, voting", "pcreg-auto": "pcreg FPFH+RANSAC+ICP, voxel auto",
+         "mtpcr-auto": "MT-PCR, voxel auto", "mtpcr-icp-auto": "MT-PCR + ICP, voxel auto"}
 #: registrators run per pair -> the rows each gives: (row method, "step" of a pipeline or None for the result)
 RUNNERS = {"open3d": (("open3d", None),), "pcreg": (("pcreg", None),),
            "mtpcr-icp": (("mtpcr", "mtpcr"), ("mtpcr-icp", None)),
            "mtpcr-ransac-icp": (("mtpcr-ransac", "mtpcr"), ("mtpcr-ransac-icp", None)),
-           VOTE: ((VOTE, None),)}
+           VOTE: ((VOTE, None),), "pcreg-auto": (("pcreg-auto", None),),
+           "mtpcr-icp-auto": (("mtpcr-auto", "mtpcr"), ("mtpcr-icp-auto", None))}
 RANSAC_INFERENCE = {"pose": "ransac"}  # the other InferenceConfig options at their defaults (the authors')
 
 
@@ -245,8 +249,9 @@ def training_data_text(folder: Path) -> str:
 # -- the methods -----------------------------------------------------------------------------------------------
 
 
-def make_methods(weights: str | None = None, *, vote: bool = False):
-    """{runner name: registrator} (see :data:`RUNNERS`), the MT-PCR ones with the ``weights``."""
+def make_methods(weights: str | None = None, *, vote: bool = False, auto_voxel: bool = False):
+    """{runner name: registrator} (see :data:`RUNNERS`), the MT-PCR ones with the ``weights``; with
+    ``auto_voxel`` also pcreg's classical pipeline and MT-PCR + ICP at ``voxel_size="auto"``."""
     from pcreg.registration import ICPRegistrator, RegistrationPipeline, VotingRegistrator
     from pcreg.registration.classical import FPFHRansacRegistrator
 
@@ -260,6 +265,10 @@ def make_methods(weights: str | None = None, *, vote: bool = False):
     }
     if vote:
         methods[VOTE] = VotingRegistrator(load_mtpcr(weights), ICPRegistrator(voxel_size=0.1))
+    if auto_voxel:
+        methods["pcreg-auto"] = FPFHRansacRegistrator(voxel_size="auto", engine="pcreg", random_state=0)
+        methods["mtpcr-icp-auto"] = RegistrationPipeline([("mtpcr", load_mtpcr(weights).set_params(voxel_size="auto")),
+                                                          ("icp", ICPRegistrator(voxel_size="auto"))])
     return methods
 
 
@@ -273,6 +282,8 @@ def _configure(name: str, reg, voxel: float, data_voxel: float) -> None:
         reg.set_params(mtpcr__voxel_size=data_voxel, icp__voxel_size=voxel)
     elif name == VOTE:
         reg.set_params(registrator__voxel_size=data_voxel, refiner__voxel_size=voxel)
+    elif name in AUTO_VOXEL:
+        pass  # voxel_size="auto": each pair's own estimate
     else:
         raise ValueError(f"unknown method {name!r}")
 
@@ -356,7 +367,7 @@ def report(groups, rows, *, command: str, max_rotation: float, weights: str, sca
 
     from pcreg.registration.learned import PRETRAINED
 
-    methods = [m for m in (*METHODS, VOTE) if any(r["method"] == m for r in rows)]
+    methods = [m for m in (*METHODS, VOTE, *AUTO_VOXEL) if any(r["method"] == m for r in rows)]
     learned = [m for m in methods if m in LEARNED]
     bands = [b for b in BENCH_BANDS if any(band == b for (_, band) in groups)]
     folder = weights_folder(weights)
@@ -412,6 +423,19 @@ def report(groups, rows, *, command: str, max_rotation: float, weights: str, sca
     if summary:
         header = ["overlap, rotation", "best classical", "best MT-PCR", "MT-PCR - classical (pairs)"]
         body += f"### Learned vs classical on the test scans\n\n{markdown_table(header, summary)}\n\n{icp_line}\n\n"
+    auto = []
+    for band in bands:
+        for m, tuned in AUTO_VOXEL.items():
+            a, t = summarise(rows, m, "real scans", band), summarise(rows, tuned, "real scans", band)
+            if a and t:
+                auto.append([band_label(band, max_rotation), LABEL[tuned], f"{t['ok']}/{t['n']}", f"{a['ok']}/{a['n']}",
+                             f"{100 * (a['recall'] - t['recall']):+.1f}"])
+    if auto:
+        header = ["overlap, rotation", "method", "tuned voxel: successes", "voxel auto: successes",
+                  "auto - tuned (recall points)"]
+        body += (f"### Automatic voxel size on the test scans\n\n{markdown_table(header, auto)}\n\n"
+                 f"`voxel_size=\"auto\"` estimates each pair's voxel from its points "
+                 f"(`pcreg.ops.estimate_voxel_size`); success is still judged in the scan's tuned voxels.\n\n")
     if has_synthetic:
         body += f"### Synthetic scenes (held-out seeds)\n\n{table('synthetic', False)}\n"
     if write:
@@ -437,6 +461,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-rotation", type=float, default=60.0,
                     help="largest rotation of the two bounded bands, degrees (default 60)")
     ap.add_argument("--vote", action="store_true", help="also MT-PCR + ICP in a VotingRegistrator (8x the cost)")
+    ap.add_argument("--auto-voxel", action="store_true",
+                    help="also pcreg's classical pipeline and MT-PCR + ICP with voxel_size='auto'")
     ap.add_argument("--threads", type=int, default=1, help="torch and numba threads (default 1)")
     ap.add_argument("--quick", action="store_true",
                     help="2 test-scan pairs and 1 synthetic pair per band, every method; no report unless --out")
@@ -459,7 +485,7 @@ def main(argv=None) -> int:
     per_band, synthetic = (2, 1) if args.quick else (args.per_band, args.synthetic)
     scans = load_split(SPLIT)
     groups = make_pairs(per_band, args.max_rotation, scans=scans, synthetic=synthetic)
-    methods = make_methods(weights, vote=args.vote)
+    methods = make_methods(weights, vote=args.vote, auto_voxel=args.auto_voxel)
     t0 = time.perf_counter()
     rows = run(groups, methods)
     print(f"{len(rows)} results in {(time.perf_counter() - t0) / 60:.1f} minutes", flush=True)
