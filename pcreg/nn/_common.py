@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -13,6 +14,26 @@ from ..validation import check_option
 
 _NORMS = ("layernorm", "rmsnorm")
 """Accepted ``norm`` of :func:`_make_norm` (and of the Mamba layers)."""
+
+
+_LIBRARY = torch.library.Library("pcreg", "DEF")  # the operators of pcreg's numba kernels
+
+
+def cpu_op(qualname: str):
+    """Decorator: the type-annotated function as the CPU kernel of a new torch operator ``qualname``
+    (``"pcreg::name"``; schema inferred from the annotations, as ``torch.library.custom_op`` does), returned
+    as its ``OpOverload``; add ``torch.library.register_fake`` / ``register_autograd`` to it.
+
+    Unlike ``torch.library.custom_op``, a call does not pass through torch's dynamo guard, whose first use
+    imports ``torch._dynamo`` (about 2 s of a cold start on a CPU machine).
+    """
+    def define(fn):
+        torch.library.define(qualname, torch.library.infer_schema(fn, mutates_args=()), lib=_LIBRARY)
+        torch.library.impl(qualname, "CPU", fn, lib=_LIBRARY)
+        namespace, name = qualname.split("::")
+        return getattr(getattr(torch.ops, namespace), name).default
+
+    return define
 
 
 def _np(x: Tensor) -> np.ndarray:

@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ._common import _check_tensor, _FeedForward, _np, _shape
+from ._common import _check_tensor, _FeedForward, _np, _shape, cpu_op
 
 __all__ = [
     "masked_attention",
@@ -763,7 +763,7 @@ def _spot_inputs(q: Tensor, k: Tensor, v: Tensor) -> tuple:
     return _np(q), _np(k).reshape(b, m, h, d), _np(v).reshape(b, m, h, -1)
 
 
-@torch.library.custom_op("pcreg::spot_attention_fwd", mutates_args=(), device_types="cpu")
+@cpu_op("pcreg::spot_attention_fwd")
 def _spot_fwd_op(q: Tensor, k: Tensor, v: Tensor, idx: Tensor, pad: Tensor, scale: float) -> tuple[Tensor, Tensor]:
     """Numba forward; q (B, H, N, D), k (B, M, H * D), v (B, M, H * E), idx (B, N, S) int64, pad bool."""
     from ._spot_kernels import spot_forward
@@ -775,13 +775,13 @@ def _spot_fwd_op(q: Tensor, k: Tensor, v: Tensor, idx: Tensor, pad: Tensor, scal
     return out, w
 
 
-@_spot_fwd_op.register_fake
+@torch.library.register_fake(_spot_fwd_op)
 def _(q, k, v, idx, pad, scale):
     b, h, n, _ = q.shape
     return q.new_empty(b, h, n, v.shape[2] // h), q.new_empty(b, h, n, idx.shape[2])
 
 
-@torch.library.custom_op("pcreg::spot_attention_bwd", mutates_args=(), device_types="cpu")
+@cpu_op("pcreg::spot_attention_bwd")
 def _spot_bwd_op(q: Tensor, k: Tensor, v: Tensor, idx: Tensor, pad: Tensor, scale: float, w: Tensor,
                  dout: Tensor, dw: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Numba backward: ``(dq, dk, dv)`` in the shapes of ``q``, ``k``, ``v``."""
@@ -797,7 +797,7 @@ def _spot_bwd_op(q: Tensor, k: Tensor, v: Tensor, idx: Tensor, pad: Tensor, scal
     return dq.to(q.dtype), dk.view(k.shape).to(k.dtype), dv.view(v.shape).to(v.dtype)
 
 
-@_spot_bwd_op.register_fake
+@torch.library.register_fake(_spot_bwd_op)
 def _(q, k, v, idx, pad, scale, w, dout, dw):
     return q.new_empty(q.shape), k.new_empty(k.shape), v.new_empty(v.shape)
 
@@ -816,7 +816,7 @@ def _spot_backward(ctx, dout, dw):
     return dq, dk, dv, None, None, None
 
 
-_spot_fwd_op.register_autograd(_spot_backward, setup_context=_spot_setup_context)
+torch.library.register_autograd(_spot_fwd_op, _spot_backward, setup_context=_spot_setup_context)
 
 
 def spot_attention(q: Tensor, k: Tensor, v: Tensor, indices: Tensor, *, padding_mask: Tensor | None = None,
@@ -831,7 +831,7 @@ def spot_attention(q: Tensor, k: Tensor, v: Tensor, indices: Tensor, *, padding_
 
     - ``"torch"``: gathers the keys and values of every query, then two einsums (any device, any order of
       derivatives, attention dropout);
-    - ``"numba"``: fused CPU kernels (custom ops ``pcreg::spot_attention_fwd`` / ``_bwd``, a hand-written
+    - ``"numba"``: fused CPU kernels (torch operators ``pcreg::spot_attention_fwd`` / ``_bwd``, a hand-written
       backward; first derivatives only, no dropout) that never build the gathered tensors; faster at the
       cpu-small network's training sizes (``benchmarks/bench_training.py``, kernels table). Results agree
       with ``"torch"`` to float rounding;

@@ -54,7 +54,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ._common import _np
+from ._common import _np, cpu_op
 
 __all__ = ["BACKENDS", "KPConv", "kernel_influence", "kernel_point_conv", "load_kernel_points",
            "random_kernel_points"]
@@ -248,7 +248,7 @@ def _geometry_needs_grad(*tensors: Tensor) -> bool:
     return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
-@torch.library.custom_op("pcreg::kpconv_influence", mutates_args=(), device_types="cpu")
+@cpu_op("pcreg::kpconv_influence")
 def _influence_op(query_points: Tensor, support_points: Tensor, neighbors: Tensor, kernel_points: Tensor,
                   sigma: float, expanded: bool) -> Tensor:
     """Numba influence (no autograd); points in one float dtype, kernel points in the working dtype."""
@@ -262,7 +262,7 @@ def _influence_op(query_points: Tensor, support_points: Tensor, neighbors: Tenso
     return out
 
 
-@_influence_op.register_fake
+@torch.library.register_fake(_influence_op)
 def _(query_points, support_points, neighbors, kernel_points, sigma, expanded):
     return kernel_points.new_empty(neighbors.shape + (kernel_points.shape[0],))
 
@@ -298,7 +298,7 @@ def _influence_backend(backend: str, query_points: Tensor, support_points: Tenso
     return "torch"
 
 
-@torch.library.custom_op("pcreg::kpconv_aggregate", mutates_args=(), device_types="cpu")
+@cpu_op("pcreg::kpconv_aggregate")
 def _aggregate_op(features: Tensor, neighbors: Tensor, influence: Tensor, counted: Tensor) -> tuple[Tensor, Tensor]:
     """Numba aggregation: ``ws`` (Nq, P, C_in), the influence-weighted neighbour features divided by the count,
     and the count ``n(q)`` (Nq,) of the valid neighbours ``j`` with ``counted[j]``, at least 1."""
@@ -311,13 +311,13 @@ def _aggregate_op(features: Tensor, neighbors: Tensor, influence: Tensor, counte
     return ws, count
 
 
-@_aggregate_op.register_fake
+@torch.library.register_fake(_aggregate_op)
 def _(features, neighbors, influence, counted):
     nq = neighbors.shape[0]
     return features.new_empty(nq, influence.shape[2], features.shape[1]), features.new_empty(nq)
 
 
-@torch.library.custom_op("pcreg::kpconv_aggregate_bwd", mutates_args=(), device_types="cpu")
+@cpu_op("pcreg::kpconv_aggregate_bwd")
 def _aggregate_bwd_op(grad: Tensor, features: Tensor, neighbors: Tensor, influence: Tensor, count: Tensor,
                       need_features: bool, need_influence: bool) -> tuple[Tensor, Tensor]:
     """Numba backward: ``(d features, d influence)``; a gradient not asked for is an empty tensor."""
@@ -339,7 +339,7 @@ def _aggregate_bwd_op(grad: Tensor, features: Tensor, neighbors: Tensor, influen
     return df, dinf
 
 
-@_aggregate_bwd_op.register_fake
+@torch.library.register_fake(_aggregate_bwd_op)
 def _(grad, features, neighbors, influence, count, need_features, need_influence):
     return (features.new_empty(features.shape if need_features else (0,)),
             influence.new_empty(influence.shape if need_influence else (0,)))
@@ -360,7 +360,7 @@ def _aggregate_backward(ctx, dws, dcount):
     return (df if need_f else None), None, (dinf if need_inf else None), None
 
 
-_aggregate_op.register_autograd(_aggregate_backward, setup_context=_aggregate_setup_context)
+torch.library.register_autograd(_aggregate_op, _aggregate_backward, setup_context=_aggregate_setup_context)
 
 
 def _conv_backend(backend: str, features: Tensor, weights: Tensor, query_points: Tensor, support_points: Tensor,

@@ -5,7 +5,7 @@ Three implementations share one contract (:func:`selective_scan`):
 - ``"reference"``: :func:`selective_scan_ref`, a readable O(L) torch loop (``unbind``/``stack``, so its
   autograd backward stays O(L)), computed in float32 (float64 when any input is float64). It is the oracle
   and runs on any device, but it materialises (B, D, L, N) tensors (about 2 GB at D=512, N=16, L=8192).
-- ``"numba"``: fused CPU kernels exposed as the custom ops ``pcreg::selective_scan_fwd`` and
+- ``"numba"``: fused CPU kernels exposed as the torch operators ``pcreg::selective_scan_fwd`` and
   ``pcreg::selective_scan_bwd`` (with fake kernels, autograd and FLOP formulas). The backward recomputes the
   states chunk by chunk; memory stays O(B·D·L + B·G·L·N). Results do not depend on the thread count.
 - ``"cuda"``: mamba-ssm's ``selective_scan_fn`` when ``mamba_ssm`` is importable and the tensors are on CUDA.
@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..validation import check_bool, check_option, check_same_device
-from ._common import _check_tensor, _np
+from ._common import _check_tensor, _np, cpu_op
 
 __all__ = ["selective_scan", "selective_scan_ref", "scan_flops", "scan_backward_flops", "BACKENDS"]
 
@@ -195,7 +195,7 @@ def _kernel_inputs(u, delta, A, B, C, D, z, delta_bias):
     return _np(u), _np(delta), _np(A), Bt, Ct, Dv, zz, bias
 
 
-@torch.library.custom_op("pcreg::selective_scan_fwd", mutates_args=(), device_types="cpu")
+@cpu_op("pcreg::selective_scan_fwd")
 def _scan_fwd_op(
     u: Tensor,
     delta: Tensor,
@@ -228,7 +228,7 @@ def _scan_fwd_op(
     return out, last, ckpt
 
 
-@_scan_fwd_op.register_fake
+@torch.library.register_fake(_scan_fwd_op)
 def _(u, delta, A, B, C, D, z, delta_bias, delta_softplus, chunk):
     nb, nd, nl = u.shape
     return (
@@ -237,7 +237,7 @@ def _(u, delta, A, B, C, D, z, delta_bias, delta_softplus, chunk):
     )
 
 
-@torch.library.custom_op("pcreg::selective_scan_bwd", mutates_args=(), device_types="cpu")
+@cpu_op("pcreg::selective_scan_bwd")
 def _scan_bwd_op(
     dout: Tensor,
     dlast: Optional[Tensor],
@@ -286,7 +286,7 @@ def _scan_bwd_op(
     return tt(du), tt(ddl), tt(dA_rows.sum(0)), dB, dC, tt(dD_rows.sum(0)), dz_t, tt(db_rows.sum(0))
 
 
-@_scan_bwd_op.register_fake
+@torch.library.register_fake(_scan_bwd_op)
 def _(dout, dlast, ckpt, u, delta, A, B, C, D, z, delta_bias, delta_softplus, chunk):
     nd = u.shape[1]
     return (
@@ -317,7 +317,7 @@ def _backward(ctx, dout, dlast, dckpt):
     )
 
 
-_scan_fwd_op.register_autograd(_backward, setup_context=_setup_context)
+torch.library.register_autograd(_scan_fwd_op, _backward, setup_context=_setup_context)
 
 
 def _register_flops():

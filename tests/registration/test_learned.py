@@ -378,3 +378,17 @@ def test_inference_options_apply_to_a_fitted_registrator_without_a_refit(fitted,
     assert fitted.model_.config.inference.pose == "svd"  # until the next call syncs it
     fitted.predict(p.source, p.target)
     assert fitted.model_.config.inference.pose == "hypotheses"
+
+
+def test_the_first_registration_does_not_import_torch_dynamo():
+    """pcreg's numba operators bypass torch.library.custom_op's dynamo guard, whose first call imports
+    torch._dynamo (about 2 s of a cold start)."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom pcreg.data import load_lidar_pair\nfrom pcreg.registration import MTPCRRegistrator\n"
+            "p = load_lidar_pair()\nMTPCRRegistrator.from_pretrained(verbose=0).register(p.source, p.target)\n"
+            "print(sorted(m for m in sys.modules if m.startswith('torch._dynamo')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]"
