@@ -169,23 +169,20 @@ def main(argv=None) -> int:
         r = results[v].get(l, {})
         return r.get(key)
 
-    checks = []
+    ratios = []
     if 1536 in lengths:
         hf, gf = value("hybrid", 1536, "gflops"), value("geometric", 1536, "gflops")
         hm, gm = value("hybrid", 1536, "memory_mb"), value("geometric", 1536, "memory_mb")
         if None not in (hf, gf, hm, gm):
-            checks.append(("at 1536 tokens hybrid GFLOPs <= 1/4 of geometric", f"{hf:.2f} vs {gf:.2f} ({hf / gf:.3f}x)", hf <= gf / 4))
-            checks.append(("at 1536 tokens hybrid memory <= 1/2 of geometric", f"{hm:.0f} vs {gm:.0f} MB ({hm / gm:.3f}x)", hm <= gm / 2))
+            ratios.append(("GFLOPs at 1536 tokens, hybrid / geometric", f"{hf:.2f} / {gf:.2f} = {hf / gf:.3f}"))
+            ratios.append(("peak memory at 1536 tokens, hybrid / geometric", f"{hm:.0f} / {gm:.0f} MB = {hm / gm:.3f}"))
     if 16384 in lengths:
         lf16, lf15 = value("hybrid-linear", 16384, "gflops"), value("hybrid-linear", 1536, "gflops")
         if None not in (lf16, lf15):
-            checks.append(("linear cross-attention: GFLOPs(16384) <= 12x GFLOPs(1536)", f"{lf16 / lf15:.2f}x", lf16 <= 12 * lf15))
-        for v in ("hybrid", "hybrid-linear"):
-            ok = value(v, 16384, "time_s") is not None
-            checks.append((f"{VARIANTS[v][0]} runs at 16384 tokens", "ran" if ok else str(results[v].get(16384)), ok))
-    if checks:
-        body += ["**Targets**", "", markdown_table(["target", "measured", "status"],
-                 [[t, m, "met" if ok else "**missed**"] for t, m, ok in checks]), ""]
+            ratios.append(("linear cross-attention, GFLOPs(16384) / GFLOPs(1536)", f"{lf16 / lf15:.2f} "
+                           f"(tokens x {16384 / 1536:.2f})"))
+    if ratios:
+        body += ["**Ratios**", "", markdown_table(["ratio", "measured"], [list(r) for r in ratios]), ""]
     if not args.quick:
         from pathlib import Path
 

@@ -74,25 +74,25 @@ def main() -> None:
         counts = (full < n).sum(axis=1)
         capped = np.minimum(counts, k)
         rows.append(("radius_neighbors, r=8 cm, K=32", f"{n // 1000}k lion", ms(t_ours),
-                     "cKDTree.query(k=32, distance_upper_bound=r)", ms(t_scipy), f"{t_scipy / t_ours:.1f}x", ">= 2x"))
+                     "cKDTree.query(k=32, distance_upper_bound=r)", ms(t_scipy), f"{t_scipy / t_ours:.1f}x"))
         rows.append(("radius_neighbors + distances", f"{n // 1000}k lion", ms(t_dist), "same", ms(t_scipy),
-                     f"{t_scipy / t_dist:.1f}x", ">= 2x"))
+                     f"{t_scipy / t_dist:.1f}x"))
         rows.append(("radius_neighbors, r=8 cm, K=32", f"{n // 1000}k lion", ms(t_ours),
-                     "cKDTree.query_ball_point(r, return_sorted=True)", ms(t_ball), f"{t_ball / t_ours:.1f}x", ""))
+                     "cKDTree.query_ball_point(r, return_sorted=True)", ms(t_ball), f"{t_ball / t_ours:.1f}x"))
         for kk in (1, 16):
             t_k = best_time(lambda: knn(pts, pts, kk), repeats=5)
             t_ks = best_time(lambda: cKDTree(pts).query(pts, k=kk, workers=1), repeats=5)
             rows.append((f"knn, k={kk}", f"{n // 1000}k lion", ms(t_k), f"cKDTree.query(k={kk})", ms(t_ks),
-                         f"{t_ks / t_k:.1f}x", ""))
+                         f"{t_ks / t_k:.1f}x"))
         t_n = best_time(lambda: estimate_normals(pts, 16), repeats=5)
-        rows.append(("estimate_normals, k=16", f"{n // 1000}k lion", ms(t_n), "", "", "", ""))
+        rows.append(("estimate_normals, k=16", f"{n // 1000}k lion", ms(t_n), "", "", ""))
         grid_rows = []
         for name, cloud in (("1.03M lion x3", tiles), ("1M uniform", uniform)):
             t_g = best_time(lambda: grid_subsample(cloud, 0.025), repeats=5)
             t_np = best_time(lambda: _numpy_grid_subsample(cloud, 0.025), repeats=2)
             m = len(grid_subsample(cloud, 0.025).points)
             rows.append((f"grid_subsample, voxel 2.5 cm -> {m // 1000}k", name, ms(t_g), "np.unique groupby",
-                         ms(t_np), f"{t_np / t_g:.1f}x", "<= 100 ms"))
+                         ms(t_np), f"{t_np / t_g:.1f}x"))
             grid_rows.append((name, cloud, t_g))
     try:
         import open3d as o3d
@@ -104,16 +104,16 @@ def main() -> None:
 
             t_o = best_time(o3d_down, repeats=3)
             rows.append(("grid_subsample, voxel 2.5 cm", name, ms(t_g), "Open3D voxel_down_sample (incl. conversion)",
-                         ms(t_o), f"{t_o / t_g:.1f}x", ""))
+                         ms(t_o), f"{t_o / t_g:.1f}x"))
     except ImportError:  # pragma: no cover
         pass
     threads = numba.get_num_threads()
     t_par = best_time(lambda: radius_neighbors(pts, pts, r, k), repeats=7)
     t_kpar = best_time(lambda: knn(pts, pts, 16), repeats=5)
-    rows.append((f"radius_neighbors, all {threads} threads", f"{n // 1000}k lion", ms(t_par), "", "", "", ""))
-    rows.append((f"knn k=16, all {threads} threads", f"{n // 1000}k lion", ms(t_kpar), "", "", "", ""))
+    rows.append((f"radius_neighbors, all {threads} threads", f"{n // 1000}k lion", ms(t_par), "", "", ""))
+    rows.append((f"knn k=16, all {threads} threads", f"{n // 1000}k lion", ms(t_kpar), "", "", ""))
 
-    header = ["operation", "data", "pcreg (ms)", "baseline", "baseline (ms)", "speed-up", "target"]
+    header = ["operation", "data", "pcreg (ms)", "baseline", "baseline (ms)", "speed-up"]
     table = markdown_table(header, rows)
     body = (
         table

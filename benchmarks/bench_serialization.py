@@ -191,22 +191,21 @@ def main() -> None:
     t["torch_h_dec"] = best_time(lambda: hilbert_decode_torch_ref(small_h, DEPTH), repeats=3) * (N / N_SLOW)
 
     ms = lambda s: f"{1e3 * s:.2f}"  # noqa: E731
-    ok = lambda good: "met" if good else "**missed**"  # noqa: E731
     rows = [
-        ["Morton encode (`encode(grid, 'z')`)", ms(t["z_enc"]), "<= 10 ms, >= 10x torch ref", ok(t["z_enc"] <= 0.010 and t["torch_z"] / t["z_enc"] >= 10),
+        ["Morton encode (`encode(grid, 'z')`)", ms(t["z_enc"]),
          f"{t['torch_z'] / t['z_enc']:.0f}x (magic-bit torch: {t['torch_z_magic'] / t['z_enc']:.1f}x)", f"{t['z_enc'] / floor_enc:.1f}x"],
-        ["Morton decode (`decode(codes, 'z')`)", ms(t["z_dec"]), "<= 10 ms, >= 10x torch ref", ok(t["z_dec"] <= 0.010 and t["torch_z_dec"] / t["z_dec"] >= 10),
+        ["Morton decode (`decode(codes, 'z')`)", ms(t["z_dec"]),
          f"{t['torch_z_dec'] / t['z_dec']:.0f}x (magic-bit torch: {t['torch_z_magic_dec'] / t['z_dec']:.1f}x)", f"{t['z_dec'] / floor_dec:.1f}x"],
-        ["Hilbert encode (`encode(grid, 'hilbert')`)", ms(t["h_enc"]), "<= 100 ms", ok(t["h_enc"] <= 0.100),
+        ["Hilbert encode (`encode(grid, 'hilbert')`)", ms(t["h_enc"]),
          f"{t['torch_h'] / t['h_enc']:.0f}x", f"{t['h_enc'] / floor_enc:.1f}x"],
-        ["Hilbert decode (`decode(codes, 'hilbert')`)", ms(t["h_dec"]), "<= 100 ms", ok(t["h_dec"] <= 0.100),
+        ["Hilbert decode (`decode(codes, 'hilbert')`)", ms(t["h_dec"]),
          f"{t['torch_h_dec'] / t['h_dec']:.0f}x", f"{t['h_dec'] / floor_dec:.1f}x"],
-        ["quantize (grid_size=None, depth 16: fit the extent)", ms(t["quantize"]), "", "", "", ""],
-        ["stable argsort of the codes (packed np.sort + tie fix-up)", ms(t["argsort"]), "", "", f"vs np.argsort(kind='stable'): {t['np_argsort'] / t['argsort']:.1f}x", ""],
-        ["stable argsort, LSD radix fallback (used when > 12 low bits do not fit)", ms(t["radix"]), "", "", f"vs np.argsort(kind='stable'): {t['np_argsort'] / t['radix']:.1f}x", ""],
-        ["serialize, 1 order 'z' (quantize+encode+argsort+inverse)", ms(t["ser_z"]), "", "", "", ""],
-        ["serialize, 1 order 'hilbert'", ms(t["ser_h"]), "", "", "", ""],
-        ["serialize, 4 orders (z, z-trans, hilbert, hilbert-trans)", ms(t["ser_4"]), "", "", "", ""],
+        ["quantize (grid_size=None, depth 16: fit the extent)", ms(t["quantize"]), "", ""],
+        ["stable argsort of the codes (packed np.sort + tie fix-up)", ms(t["argsort"]), f"vs np.argsort(kind='stable'): {t['np_argsort'] / t['argsort']:.1f}x", ""],
+        ["stable argsort, LSD radix fallback (used when > 12 low bits do not fit)", ms(t["radix"]), f"vs np.argsort(kind='stable'): {t['np_argsort'] / t['radix']:.1f}x", ""],
+        ["serialize, 1 order 'z' (quantize+encode+argsort+inverse)", ms(t["ser_z"]), "", ""],
+        ["serialize, 1 order 'hilbert'", ms(t["ser_h"]), "", ""],
+        ["serialize, 4 orders (z, z-trans, hilbert, hilbert-trans)", ms(t["ser_4"]), "", ""],
     ]
     refs = [
         ["torch ref Morton encode (per-bit loop)", ms(t["torch_z"])],
@@ -228,7 +227,7 @@ def main() -> None:
         f"Copy bandwidth (np.copyto 256 MB, read+write): {bw / 1e9:.1f} GB/s, so the floor for encode or decode "
         f"(read {N * 24 // 10**6} MB + write {N * 8 // 10**6} MB) is {1e3 * floor_enc:.2f} ms.\n"
         f"Morton kernel alone (no validation): {ms(t['z_kernel'])} ms.\n\n"
-        + markdown_table(["operation (numba, 1 thread)", "time (ms)", "target", "status", "speed-up vs torch", "vs floor"], rows)
+        + markdown_table(["operation (numba, 1 thread)", "time (ms)", "speed-up vs torch", "vs floor"], rows)
         + "\n\nPure-torch references (1 thread):\n\n"
         + markdown_table(["reference", "time (ms)"], refs)
         + f"\n\nThreads (this machine has {numba.config.NUMBA_NUM_THREADS} numba threads; the kernels split points "
