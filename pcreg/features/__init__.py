@@ -1,12 +1,11 @@
 """Hand-crafted local descriptors and matching in feature space.
 
-- :func:`compute_fpfh`: Fast Point Feature Histograms (33 bins) through Open3D, with Open3D's radius
-  normals when none are given.
+- :func:`compute_fpfh`: Fast Point Feature Histograms (33 bins; numba kernels that reproduce Open3D's
+  ``compute_fpfh_feature``), with radius normals (as Open3D's) when none are given.
 - :func:`mutual_matches`: nearest neighbours in feature space, (source index, target index) pairs, with an
   optional mutual (cross-check) filter.
 
-numpy arrays or torch tensors in, the same kind out. Open3D is imported when a function needs it, never at
-``import pcreg.features``.
+numpy arrays or torch tensors in, the same kind out. Nothing here imports Open3D.
 
 Examples:
     >>> import numpy as np

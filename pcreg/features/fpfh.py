@@ -1,4 +1,10 @@
-"""Fast Point Feature Histograms (FPFH) through Open3D."""
+"""Fast Point Feature Histograms (FPFH) and radius normals: numba reproductions of Open3D's.
+
+:func:`compute_fpfh` gives the descriptors of Open3D's ``compute_fpfh_feature`` and, without normals, the
+normals of its ``estimate_normals``, both with ``KDTreeSearchParamHybrid(radius, max_nn)`` neighbourhoods,
+computed by pcreg's own kernels (:mod:`pcreg.features._fpfh_kernels`) on :func:`pcreg.ops.radius_neighbors`
+rows; Open3D is not imported (``_o3d_cloud`` serves the ``engine="open3d"`` registrator only).
+"""
 
 from __future__ import annotations
 
@@ -24,19 +30,36 @@ def _o3d_cloud(points: np.ndarray, normals: np.ndarray | None = None):
     return cloud
 
 
+def _hybrid(points: np.ndarray, radius: float, max_nn: int):
+    """Open3D's hybrid neighbourhoods: at most ``max_nn`` nearest points strictly within ``radius``.
+
+    Returns ``(indices (N, max_nn), counts (N,), squared distances (N, max_nn))``: row i lists its
+    ``counts[i]`` neighbours nearest first (the point itself first, ties to the smaller index), then padding.
+    """
+    from ..ops import radius_neighbors
+    from . import _fpfh_kernels as FK
+
+    idx = radius_neighbors(points, points, radius, max_nn)  # inclusive radius; hybrid_rows makes it strict
+    counts, d2 = FK.hybrid_rows(points, idx, radius * radius)
+    return idx, counts, d2
+
+
 def _radius_normals(points: np.ndarray, radius: float, max_nn: int) -> np.ndarray:
     """Open3D's normals from at most ``max_nn`` neighbours within ``radius``, oriented outwards.
+
+    The normals of Open3D's ``estimate_normals(KDTreeSearchParamHybrid(radius, max_nn))`` (its default
+    fast eigensolver, covariance from raw second moments), computed in numba on the cloud centred on its
+    centroid (raw moments lose digits far from the origin); fewer than 3 neighbours give (0, 0, 1).
 
     Open3D leaves the sign of each normal to its eigen-solver, which is not rotation-covariant: a rotated
     copy of a cloud gets different signs, so different FPFH. Here every normal is flipped to point away
     from the cloud's centroid (``n . (p - c) >= 0``), which rotates with the cloud.
     """
-    import open3d as o3d
+    from . import _fpfh_kernels as FK
 
-    centred = points - points.mean(axis=0)  # Open3D's covariances lose digits far from the origin
-    cloud = _o3d_cloud(centred)
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
-    normals = np.array(np.asarray(cloud.normals), dtype=np.float64, order="C")
+    centred = np.ascontiguousarray(points - points.mean(axis=0))
+    idx, counts, _ = _hybrid(centred, radius, max_nn)
+    normals = FK.hybrid_normals(centred, idx, counts)
     flip = np.einsum("ij,ij->i", normals, centred) < 0
     normals[flip] *= -1.0
     return normals
@@ -65,7 +88,7 @@ def compute_fpfh(
     normal_radius: float | None = None,
     normal_max_nn: int = 30,
 ) -> Any:
-    """Fast Point Feature Histograms of every point (Open3D's ``compute_fpfh_feature``).
+    """Fast Point Feature Histograms of every point (those of Open3D's ``compute_fpfh_feature``).
 
     Each descriptor histograms the angles between the point's normal and those of at most ``max_nn``
     neighbours within ``radius`` (11 bins for each of 3 angles, 33 in all: the point's own histogram plus
@@ -73,11 +96,15 @@ def compute_fpfh(
     neighbours, 0 where it has none). Descriptors are invariant to rigid motions as
     long as the normals rotate with the cloud.
 
-    Without ``normals``, they are estimated by Open3D from at most ``normal_max_nn`` neighbours within
-    ``normal_radius`` (default ``0.4 * radius``: 2 voxels against 5 in the usual recipe) and oriented
-    away from the cloud's centroid, a rotation-covariant choice (Open3D's own signs are not).
+    Without ``normals``, they are estimated as Open3D's ``estimate_normals`` does, from at most
+    ``normal_max_nn`` neighbours within ``normal_radius`` (default ``0.4 * radius``: 2 voxels against 5 in
+    the usual recipe), and oriented away from the cloud's centroid, a rotation-covariant choice (Open3D's
+    own signs are not).
 
-    The result is deterministic (it does not depend on the number of threads). Open3D is imported here.
+    Neighbourhoods are Open3D's hybrid ones: at most ``max_nn`` nearest points at a distance strictly
+    below ``radius``. Everything runs in pcreg's numba kernels (float64, on the cloud centred on its
+    centroid) and reproduces Open3D's results (same bins; values equal up to rounding), without importing
+    Open3D. The result is deterministic (it does not depend on the number of threads).
 
     Args:
         points: (N, 3) numpy array or torch tensor (any device; computed on the host).
@@ -132,11 +159,10 @@ def compute_fpfh(
 
 
 def _fpfh(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: int) -> np.ndarray:
-    """FPFH of validated float64 points with unit normals (no checks)."""
-    import open3d as o3d
+    """FPFH of validated float64 points with unit normals (no checks): Open3D's, in numba."""
+    from . import _fpfh_kernels as FK
 
-    feature = o3d.pipelines.registration.compute_fpfh_feature(
-        _o3d_cloud(points - points.mean(axis=0), normals),
-        o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn),
-    )
-    return np.array(np.asarray(feature.data).T, dtype=np.float64, order="C")  # a copy Open3D does not own
+    centred = np.ascontiguousarray(points - points.mean(axis=0))
+    normals = np.ascontiguousarray(normals, dtype=np.float64)
+    idx, counts, d2 = _hybrid(centred, radius, max_nn)
+    return FK.fpfh(FK.spfh(centred, normals, idx, counts), idx, d2, counts)

@@ -168,9 +168,9 @@ class FPFHRansacRegistrator(BaseRegistrator):
     The classical coarse registration of Open3D's tutorials, on pcreg's solvers:
 
     1. **downsample** both clouds on a voxel grid of edge ``voxel_size`` (barycentres);
-    2. **normals** from at most ``normal_max_nn`` neighbours within ``normal_radius`` (Open3D), oriented
+    2. **normals** from at most ``normal_max_nn`` neighbours within ``normal_radius`` (as Open3D's), oriented
        away from each cloud's centroid so they rotate with the cloud;
-    3. **features**: FPFH (:func:`pcreg.features.compute_fpfh`, Open3D) within ``feature_radius``;
+    3. **features**: FPFH (:func:`pcreg.features.compute_fpfh`, equal to Open3D's) within ``feature_radius``;
     4. **matching**: nearest neighbours in feature space, mutual ones only with ``mutual``
        (:func:`pcreg.features.mutual_matches`; fewer than 9 mutual matches fall back to one-way ones);
     5. **ransac**: pcreg's numba RANSAC (:func:`pcreg.solvers.ransac`) on the matches, with the
