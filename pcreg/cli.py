@@ -167,7 +167,6 @@ def _register_pairs(args: argparse.Namespace) -> int:
     its error and the run goes on; the CSV is written at the end, atomically."""
     import csv
     import io as _io
-    import time
 
     from .data import PairFiles
     from .io import _atomic_write
@@ -181,36 +180,32 @@ def _register_pairs(args: argparse.Namespace) -> int:
         pairs = PairFiles(args.pairs, require_pose=False)
     except (FileNotFoundError, ValueError) as exc:
         raise _Failure(f"--pairs {args.pairs}: {error_message(exc)}") from None
-    from .registration.base import using_voxel_size
+    from .registration._parallel import check_n_jobs, extras_voxel, register_each
 
     registrator = build_registrator(args.method, args.voxel_size, args.seed, args.weights)
     rows, failed = [], 0
     from tqdm.auto import tqdm
 
-    for i in tqdm(range(len(pairs)), desc=f"register --method {args.method}", unit="pair", disable=args.quiet):
+    try:
+        jobs = check_n_jobs(args.jobs)
+    except ValueError:
+        raise _Failure(f"--jobs must be -1 (every core) or >= 1, got {args.jobs}") from None
+    outcomes = register_each(registrator, pairs, n_jobs=jobs, voxel=extras_voxel)
+    for i, outcome in tqdm(outcomes, total=len(pairs), desc=f"register --method {args.method}", unit="pair",
+                           disable=args.quiet):
         source_path, target_path, _ = pairs.files[i]
-        voxel = pairs.voxel_sizes[i]
         row: dict[str, Any] = {"name": pairs.names[i], "source": str(source_path), "target": str(target_path),
-                               "voxel_size": voxel if voxel is not None else
-                               "" if args.voxel_size == AUTO else args.voxel_size}
-        t0 = time.perf_counter()
-        try:
-            pair = pairs[i]
-            if voxel is None:
-                result = registrator.register(pair.source, pair.target)
-            else:
-                with using_voxel_size(registrator, voxel):
-                    result = registrator.register(pair.source, pair.target)
-            row["voxel_size"] = result.info.get("voxel_size", voxel)
-            row.update({f"t{a}{b}": repr(float(result.transformation[a, b])) for a in range(4) for b in range(4)})
-            row.update(fitness=result.fitness, inlier_rmse=result.inlier_rmse, converged=result.converged,
+                               "voxel_size": outcome.voxel_size if outcome.voxel_size is not None else
+                               "" if args.voxel_size == AUTO else args.voxel_size,
+                               "seconds": f"{outcome.seconds:.3f}"}
+        if outcome.error is None:
+            T = outcome.transformation
+            row.update({f"t{a}{b}": repr(float(T[a, b])) for a in range(4) for b in range(4)})
+            row.update(fitness=outcome.fitness, inlier_rmse=outcome.inlier_rmse, converged=outcome.converged,
                        error="")
-        except _Failure:
-            raise  # the method itself cannot be built (e.g. --weights): nothing to register
-        except Exception as exc:  # this pair only: record it and go on
+        else:  # this pair only: record it and go on
             failed += 1
-            row.update(error=describe_error(exc), converged=False)
-        row["seconds"] = f"{time.perf_counter() - t0:.3f}"
+            row.update(error=describe_error(outcome.error), converged=False)
         rows.append(row)
     text = _io.StringIO()
     writer = csv.DictWriter(text, fieldnames=TRANSFORM_COLUMNS, restval="", lineterminator="\n")
@@ -226,6 +221,8 @@ def _register(args: argparse.Namespace) -> int:
 
     if args.pairs:
         return _register_pairs(args)
+    if args.jobs != 1:
+        raise _Failure("--jobs is for --pairs (one pair runs in one process)")
     if not (args.source and args.target):
         raise _Failure("give SOURCE and TARGET clouds, or --pairs MANIFEST.csv")
     registrator = build_registrator(args.method, args.voxel_size, args.seed, args.weights)
@@ -604,6 +601,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="register many pairs: a CSV with the columns source,target[,voxel_size] (or a folder of "
                           ".npz pairs); needs -o, which gets one row per pair (a failed pair: its error)")
     reg.add_argument("--quiet", action="store_true", help="no progress bar (with --pairs)")
+    reg.add_argument("--jobs", type=int, default=1, metavar="N",
+                     help="with --pairs: register in N worker processes of one thread each (-1: every core); the "
+                          "rows are those of N=1, in manifest order (default 1)")
     reg.add_argument("--method", choices=list(METHODS), default="fpfh-ransac", help="default: fpfh-ransac")
     reg.add_argument("--weights", metavar="NAME|PATH", help=WEIGHTS_HELP)
     reg.add_argument("--voxel-size", type=_voxel_size, default=AUTO,

@@ -170,3 +170,38 @@ def test_build_registrator_bad_inputs():
         params = cli.build_registrator(method).get_params(deep=True)
         voxels = {k: v for k, v in params.items() if k.split("__")[-1] == "voxel_size" and "config__" not in k}
         assert voxels and set(voxels.values()) == {"auto"}, (method, voxels)
+
+
+@pytest.mark.filterwarnings("ignore::pcreg.exceptions.ConvergenceWarning")
+def test_register_many_pairs_in_two_processes_gives_the_rows_of_one(tmp_path):
+    import csv
+
+    from pcreg.data import load_lidar_pair
+    from pcreg.io import write_points
+
+    pair = load_lidar_pair()
+    write_points(tmp_path / "s.ply", pair.source[::8])
+    write_points(tmp_path / "t.ply", pair.target[::8])
+    (tmp_path / "broken.ply").write_text("not a cloud\n")
+    (tmp_path / "m.csv").write_text("source,target\ns.ply,t.ply\nbroken.ply,t.ply\nt.ply,s.ply\n")
+    rows = {}
+    for jobs in ("1", "2"):
+        out = tmp_path / f"T{jobs}.csv"
+        proc = run("register", "--pairs", str(tmp_path / "m.csv"), "--method", "fpfh-ransac", "--jobs", jobs,
+                   "-o", str(out), "--quiet")
+        assert proc.returncode == 1 and "registered 2 of 3 pairs (1 failed)" in proc.stdout, proc.stderr[-2000:]
+        rows[jobs] = [{k: v for k, v in r.items() if k != "seconds"} for r in csv.DictReader(out.open())]
+    assert rows["1"] == rows["2"]
+    assert rows["1"][1]["error"].startswith("ValueError:") and rows["1"][0]["t00"] != ""
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--jobs", "0", "--pairs", "m.csv", "-o", "x.csv"], "--jobs must be -1 (every core) or >= 1, got 0"),
+    (["SRC", "SRC", "--jobs", "2"], "--jobs is for --pairs"),
+])
+def test_register_jobs_errors(args, message, tmp_path):
+    src = str(sample_path("lidar_pair", "source.ply"))
+    (tmp_path / "m.csv").write_text(f"source,target\n{src},{src}\n")
+    args = [src if a == "SRC" else str(tmp_path / a) if a.endswith(".csv") else a for a in args]
+    proc = run("register", *args)
+    assert proc.returncode == 2 and message in proc.stderr, proc.stderr

@@ -329,21 +329,33 @@ class BaseRegistrator:
         """``T_target_source`` (4, 4) float64 for one pair; see :meth:`register`."""
         return np.array(self.register(source, target).transformation)
 
-    def predict_many(self, pairs: Iterable[Any]) -> np.ndarray:
+    def predict_many(self, pairs: Iterable[Any], *, n_jobs: int | None = None) -> np.ndarray:
         """Transforms for many pairs (RegistrationPair objects or ``(source, target[, T])`` tuples).
 
-        Shows a tqdm progress bar when the Registrator has ``verbose > 0``.
+        Shows a tqdm progress bar when the Registrator has ``verbose > 0``. With ``n_jobs`` > 1 (-1: every
+        core) the pairs are registered in that many worker processes, each on one torch and numba thread:
+        use it when the method itself runs on one thread. The results are those of a one-at-a-time loop on
+        one thread, in input order (an int ``random_state`` is reseeded on every call; a numpy Generator is
+        refused). The first pair that raises stops the run with its error, as in the loop.
 
         Returns:
             (P, 4, 4) float64.
+
+        Raises:
+            ValueError: bad ``n_jobs``; ``n_jobs`` > 1 with a Generator ``random_state``.
         """
+        from ._parallel import check_n_jobs, register_each, registered
+
+        jobs = check_n_jobs(n_jobs)
         pairs = list(pairs)
-        iterator: Iterable[Any] = pairs
+        self._check_is_fitted()
+        self._validate_params()
+        iterator: Iterable[Any] = registered(register_each(self, pairs, n_jobs=jobs))
         if getattr(self, "verbose", 0):
             from tqdm.auto import tqdm
 
-            iterator = tqdm(pairs, desc=type(self).__name__, unit="pair")
-        out = [self.predict(*_pair_arrays(p, i)[:2]) for i, p in enumerate(iterator)]
+            iterator = tqdm(iterator, total=len(pairs), desc=type(self).__name__, unit="pair")
+        out = [outcome.transformation for _, outcome in iterator]
         return np.stack(out) if out else np.zeros((0, 4, 4))
 
     def score(

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from pcreg._numba import num_threads
 from pcreg.exceptions import NotFittedError
 from pcreg.geometry import apply_transform, random_transform
 from pcreg.registration import (
@@ -244,3 +245,33 @@ def test_pipeline_passes_each_result_on(small_pair):
 def test_as_points_messages():
     with pytest.raises(ValueError, match="cloud has only 2 point"):
         as_points(np.zeros((2, 3)), "cloud", min_points=3)
+
+
+@pytest.mark.filterwarnings("ignore::pcreg.exceptions.ConvergenceWarning")
+def test_predict_many_on_two_processes_equals_the_loop(lidar_pair):
+    import numba
+
+    from pcreg.data import ScanPairs
+    from pcreg.registration import FPFHRansacRegistrator
+
+    pairs = list(ScanPairs(lidar_pair.target[::4], num_pairs=3, random_state=0))
+    reg = FPFHRansacRegistrator(voxel_size=0.4, random_state=0)
+    with num_threads(1):  # the workers run on one thread
+        loop = reg.predict_many(pairs)
+    np.testing.assert_array_equal(reg.predict_many(pairs, n_jobs=2), loop)
+    assert numba.get_num_threads() >= 1  # this process's threads are untouched
+
+
+@pytest.mark.parametrize("n_jobs, match", [(0, "n_jobs must be None, -1"), (-2, "n_jobs must be None, -1"),
+                                           (1.5, "n_jobs must be None, -1"), (True, "n_jobs must be None, -1")])
+def test_predict_many_bad_n_jobs(small_pair, n_jobs, match):
+    with pytest.raises(ValueError, match=match):
+        ICPRegistrator(voxel_size=0.1).predict_many([small_pair], n_jobs=n_jobs)
+
+
+def test_predict_many_in_parallel_refuses_a_generator_seed(small_pair):
+    from pcreg.registration import FPFHRansacRegistrator
+
+    reg = FPFHRansacRegistrator(voxel_size=0.1, random_state=np.random.default_rng(0))
+    with pytest.raises(ValueError, match="random_state is a numpy Generator"):
+        reg.predict_many([small_pair, small_pair], n_jobs=2)

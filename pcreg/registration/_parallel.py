@@ -1,0 +1,155 @@
+"""Registering many pairs on several processes: ``predict_many(n_jobs=...)`` and ``pcreg register --jobs``.
+
+Each worker process (``spawn``: no fork of a process that already runs numba or OpenMP threads) receives the
+Registrator once, runs torch and numba on one thread, and registers the pairs it is sent; results come back
+in input order. A pair's result depends only on the Registrator and the pair (an int ``random_state`` is
+reseeded on every ``register`` call), so it is the same as in a one-at-a-time loop on one thread.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+from typing import Any, Callable, Iterable, Iterator, NamedTuple, Sequence
+
+import numpy as np
+
+from .base import BaseRegistrator, using_voxel_size
+
+__all__ = ["Outcome", "check_n_jobs", "extras_voxel", "no_voxel", "register_each", "registered"]
+
+_WORKER: dict[str, Any] = {}
+
+
+class Outcome(NamedTuple):
+    """One pair's result, as the workers send it back (picklable; the full ``info`` stays behind)."""
+
+    transformation: np.ndarray | None
+    fitness: float
+    inlier_rmse: float
+    converged: bool
+    voxel_size: float | None
+    seconds: float
+    error: BaseException | None
+
+
+def check_n_jobs(n_jobs: Any) -> int:
+    """The number of processes of ``n_jobs``: None or 1 -> 1, -1 -> every core, k >= 1 -> k."""
+    if n_jobs is None:
+        return 1
+    if isinstance(n_jobs, bool) or not isinstance(n_jobs, (int, np.integer)) or (n_jobs < 1 and n_jobs != -1):
+        raise ValueError(f"n_jobs must be None, -1 (every core) or an integer >= 1, got {n_jobs!r}")
+    return (os.cpu_count() or 1) if n_jobs == -1 else int(n_jobs)
+
+
+def _check_seeds(registrator: BaseRegistrator) -> None:
+    """A ``numpy.random.Generator`` as ``random_state`` makes each result depend on the calls before it."""
+    for key, value in registrator.get_params(deep=True).items():
+        if key.split("__")[-1] == "random_state" and isinstance(value, np.random.Generator):
+            raise ValueError(f"{key} is a numpy Generator, whose draws depend on the order of the calls: with "
+                             "n_jobs > 1 pass an int seed (every pair then gets the same stream)")
+
+
+def _one(registrator: BaseRegistrator, source: Any, target: Any, voxel: float | None) -> Outcome:
+    import time
+
+    t0 = time.perf_counter()
+    try:
+        if voxel is None:
+            result = registrator.register(source, target)
+        else:
+            with using_voxel_size(registrator, voxel):
+                result = registrator.register(source, target)
+    except Exception as exc:  # the caller decides: raise (predict_many) or record (register --pairs)
+        return Outcome(None, float("nan"), float("nan"), False, voxel, time.perf_counter() - t0, exc)
+    used = result.info.get("voxel_size", voxel)
+    return Outcome(np.array(result.transformation), result.fitness, result.inlier_rmse, result.converged,
+                   None if used is None else float(used), time.perf_counter() - t0, None)
+
+
+def _init_worker(payload: bytes) -> None:
+    import warnings
+
+    import numba
+
+    numba.set_num_threads(1)
+    registrator = pickle.loads(payload)
+    import sys
+
+    if "torch" in sys.modules:
+        import torch
+
+        torch.set_num_threads(1)
+    warnings.simplefilter("ignore")  # a worker's warnings would print out of order; results carry `converged`
+    _WORKER["registrator"] = registrator
+
+
+def _work(task: tuple[int, _Load]) -> tuple[int, Outcome]:
+    index, load = task
+    return _work_here(_WORKER["registrator"], load, index)
+
+
+class _Load:
+    """A picklable loader of pair ``i`` of ``pairs``: ``(source, target, voxel or None)``."""
+
+    def __init__(self, pairs: Sequence[Any], index: int, voxel: Callable[[Any, int], float | None]) -> None:
+        self.pairs, self.index, self.voxel = pairs, index, voxel
+
+    def __call__(self) -> tuple[Any, Any, float | None]:
+        from .base import _pair_arrays
+
+        pair = self.pairs[self.index]
+        source, target, _ = _pair_arrays(pair, self.index)
+        return source, target, self.voxel(pair, self.index)
+
+
+def no_voxel(pair: Any, index: int) -> None:
+    """The pair's voxel for :func:`register_each`: none (the Registrator's own)."""
+    return None
+
+
+def extras_voxel(pair: Any, index: int) -> float | None:
+    """The pair's voxel for :func:`register_each`: its ``extras["voxel_size"]``, if any."""
+    voxel = (getattr(pair, "extras", None) or {}).get("voxel_size")
+    return None if voxel is None else float(voxel)
+
+
+def register_each(registrator: BaseRegistrator, pairs: Sequence[Any], *, n_jobs: int = 1,
+                  voxel: Callable[[Any, int], float | None] = no_voxel) -> Iterator[tuple[int, Outcome]]:
+    """Register every pair of ``pairs`` (a sequence, indexed lazily), yielding ``(index, Outcome)`` as each
+    finishes (input order with one process). ``voxel(pair, index)`` gives a pair's own voxel size (None: the
+    Registrator's), applied with :func:`using_voxel_size`. With ``n_jobs > 1`` the pairs are loaded and
+    registered in ``n_jobs`` worker processes (``pairs`` and ``voxel`` must pickle).
+
+    Raises:
+        ValueError: ``n_jobs`` > 1 with a Generator ``random_state`` somewhere in the Registrator.
+    """
+    jobs = min(n_jobs, len(pairs))
+    if jobs <= 1:
+        for i in range(len(pairs)):
+            yield _work_here(registrator, _Load(pairs, i, voxel), i)
+        return
+    _check_seeds(registrator)
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    payload = pickle.dumps(registrator)
+    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                             initargs=(payload,)) as pool:
+        yield from pool.map(_work, ((i, _Load(pairs, i, voxel)) for i in range(len(pairs))), chunksize=1)
+
+
+def _work_here(registrator: BaseRegistrator, load: _Load, index: int) -> tuple[int, Outcome]:
+    try:
+        source, target, voxel = load()
+    except Exception as exc:  # an unreadable pair: that pair's error
+        return index, Outcome(None, float("nan"), float("nan"), False, None, 0.0, exc)
+    return index, _one(registrator, source, target, voxel)
+
+
+def registered(outcomes: Iterable[tuple[int, Outcome]]) -> Iterator[tuple[int, Outcome]]:
+    """``outcomes`` with the first error raised (as ``predict_many`` wants)."""
+    for index, outcome in outcomes:
+        if outcome.error is not None:
+            raise outcome.error
+        yield index, outcome
