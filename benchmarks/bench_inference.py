@@ -59,6 +59,9 @@ from bench_accuracy import (BANDS, RRE_MAX, RTE_MAX_VOXELS, _configure, is_regis
 from bench_classical import _quiet_open3d  # noqa: E402
 
 WEIGHTS = "cpu-small"
+PROFILE_POINTS = 20_000  # points per cloud of the profile: random subsets of the bundled LiDAR pair
+PROFILE_STAGES = ("preprocess", "backbone", "keypoint detection", "coarse blocks", "spot selection",
+                  "keypoint matching", "pose hypotheses", "fine matching", "fitness")
 ICP_VOXEL = 0.1  # replaced per pair by the classical voxel, as in bench_accuracy
 
 # name -> (label, InferenceConfig changes)
@@ -178,6 +181,125 @@ def report(groups, rows, *, command: str, max_rotation: float, ransac: dict, mod
     return body
 
 
+class _StageClock:
+    """Wall time spent in each stage of one MT-PCR ``register`` call, by wrapping the callables that make up
+    each stage (only while the context is open); what no wrapper covers (SVDs, small glue) is "other"."""
+
+    def __init__(self, reg) -> None:
+        import pcreg.metrics as metrics_mod
+        import pcreg.nn.coarse as coarse_mod
+
+        model = reg.model_
+        self.totals: dict[str, float] = {}
+        self._patches = [
+            (model, "preprocess", "preprocess"), (model.backbone, "forward", "backbone"),
+            (model.detector, "forward", "keypoint detection"), (model.coarse, "forward", "coarse blocks"),
+            (coarse_mod, "spot_neighborhoods", "spot selection"),
+            (model.coarse, "_sparse_attention", "spot selection"),
+            (model.keypoint_matching, "forward", "keypoint matching"),
+            (model.inlier_filter, "forward", "keypoint matching"),
+            (model, "_verified_hypothesis", "pose hypotheses"), (model, "_fine_neighbors", "fine matching"),
+            (model.fine_matching, "forward", "fine matching"),
+            (metrics_mod, "evaluate_registration", "fitness"),
+        ]
+        self._saved: list = []
+
+    def __enter__(self) -> "_StageClock":
+        nested = {"coarse blocks": ("spot selection",)}  # inner stages are subtracted from the outer one
+
+        def timed(fn, stage):
+            def wrapper(*args, **kwargs):
+                t0 = time.perf_counter()
+                try:
+                    return fn(*args, **kwargs)
+                finally:
+                    self.totals[stage] = self.totals.get(stage, 0.0) + time.perf_counter() - t0
+            return wrapper
+
+        for owner, name, stage in self._patches:
+            self._saved.append((owner, name, owner.__dict__.get(name, None), name in owner.__dict__))
+            setattr(owner, name, timed(getattr(owner, name), stage))
+        self._nested = nested
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for owner, name, value, had in reversed(self._saved):
+            if had:
+                setattr(owner, name, value)
+            else:
+                delattr(owner, name)
+        for outer, inners in self._nested.items():
+            self.totals[outer] = self.totals.get(outer, 0.0) - sum(self.totals.get(i, 0.0) for i in inners)
+
+
+def _profile_pair():
+    from pcreg.data import load_lidar_pair
+
+    pair = load_lidar_pair()
+    rng = np.random.default_rng(0)
+    return tuple(c[rng.choice(len(c), PROFILE_POINTS, replace=False)] for c in (pair.source, pair.target))
+
+
+def _first_call_process(weights: str) -> dict:
+    """In a fresh process: the first and a warm ``register`` (seconds) and the peak resident memory (MB)."""
+    import json
+    import subprocess
+
+    code = f"""
+import json, time, warnings
+import numpy as np
+warnings.simplefilter("ignore")
+import sys; sys.path.insert(0, {str(Path(__file__).resolve().parent)!r})
+from _common import set_threads
+set_threads(1)
+from bench_inference import _profile_pair
+from pcreg.registration import MTPCRRegistrator
+source, target = _profile_pair()
+reg = MTPCRRegistrator.from_pretrained({weights!r}, verbose=0, voxel_size=0.3)
+def status(key):  # kB -> MB, from /proc/self/status (Linux)
+    return next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith(key)) / 1024
+base = status("VmRSS")
+open("/proc/self/clear_refs", "w").write("5")  # the high-water mark restarts from here
+t0 = time.perf_counter(); reg.register(source, target); first = time.perf_counter() - t0
+t0 = time.perf_counter(); reg.register(source, target); warm = time.perf_counter() - t0
+print(json.dumps(dict(first=first, warm=warm, peak_mb=status("VmHWM"), before_mb=base)))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def profile(weights: str, repeats: int) -> str:
+    """The per-stage profile of MT-PCR's ``register`` (median over ``repeats`` warm calls, one thread), and a
+    fresh process's first call, warm call and peak memory, as Markdown."""
+    from pcreg.registration import MTPCRRegistrator
+
+    source, target = _profile_pair()
+    reg = MTPCRRegistrator.from_pretrained(weights, verbose=0, voxel_size=0.3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reg.register(source, target)
+        runs = []
+        for _ in range(repeats):
+            with _StageClock(reg) as clock:
+                t0 = time.perf_counter()
+                reg.register(source, target)
+                total = time.perf_counter() - t0
+            runs.append({**clock.totals, "total": total})
+    median = {k: float(np.median([r.get(k, 0.0) for r in runs])) for k in (*PROFILE_STAGES, "total")}
+    median["other"] = median["total"] - sum(median[k] for k in PROFILE_STAGES)
+    rows = [[k, f"{1e3 * median[k]:.0f}", f"{100 * median[k] / median['total']:.0f} %"]
+            for k in (*PROFILE_STAGES, "other", "total")]
+    fresh = _first_call_process(weights)
+    return (f"`MTPCRRegistrator.from_pretrained(\"{weights}\", voxel_size=0.3).register` on two "
+            f"{PROFILE_POINTS:,}-point clouds (random subsets of the bundled LiDAR pair), one torch and numba "
+            f"thread, median of {repeats} warm calls:\n\n"
+            + markdown_table(["stage", "time (ms)", "share"], rows)
+            + f"\n\nIn a fresh process (one thread): first call {fresh['first']:.2f} s, warm call "
+            f"{fresh['warm']:.2f} s (the first call loads the numba kernels from their disk cache); peak resident "
+            f"memory during the two calls {fresh['peak_mb']:.0f} MB, of which {fresh['before_mb']:.0f} MB before "
+            f"them (interpreter, torch, the weights).\n")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--per-group", type=int, default=24, help="pairs per (data set, overlap band); default 24")
@@ -187,11 +309,23 @@ def main(argv=None) -> int:
     ap.add_argument("--ransac-filter", type=float, default=4.0, help="keypoint filter distance, model voxels")
     ap.add_argument("--threads", type=int, default=1, help="torch and numba threads (default 1)")
     ap.add_argument("--quick", action="store_true", help="2 pairs per group, 30-90 %% only; no report written")
+    ap.add_argument("--profile", action="store_true",
+                    help="instead: the per-stage profile of one register call, first call and peak memory "
+                         "(writes docs/benchmarks/inference-profile.md unless --quick)")
     args = ap.parse_args(argv)
     if args.per_group < 1 or args.threads < 1:
         ap.error("--per-group and --threads must be >= 1")
     set_threads(args.threads)
     _quiet_open3d()
+    given = argv if argv is not None else sys.argv[1:]
+    command = "python benchmarks/bench_inference.py" + (" " + " ".join(given) if given else "")
+    if args.profile:
+        set_threads(1)
+        body = profile(WEIGHTS, repeats=3 if args.quick else 7)
+        print(body)
+        if not args.quick:
+            write_report("inference-profile", "MT-PCR inference, stage by stage", command, body)
+        return 0
     per_group = 2 if args.quick else args.per_group
     bands = ("30-90 %",) if args.quick else tuple(BAND_KEYS[b] for b in args.bands)
     groups = make_pairs(per_group, args.max_rotation, bands=bands)
@@ -200,8 +334,6 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     rows = run(groups, methods)
     print(f"{len(rows)} results in {(time.perf_counter() - t0) / 60:.1f} minutes", flush=True)
-    given = argv if argv is not None else sys.argv[1:]
-    command = "python benchmarks/bench_inference.py" + (" " + " ".join(given) if given else "")
     body = report(groups, rows, command=command, max_rotation=args.max_rotation, ransac=ransac,
                   model_voxel=model_voxel, write=not args.quick)
     if args.quick:

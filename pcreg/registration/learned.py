@@ -463,8 +463,12 @@ class MTPCRRegistrator(BaseRegistrator):
             "voxel_size": voxel,
         }
         from ..metrics import evaluate_registration
+        from ..ops import downsample
 
-        fitness, rmse, _ = evaluate_registration(source, target, T, 2.0 * voxel)
+        # on the clouds downsampled at the data's voxel, as the classical Registrators measure it (the full
+        # clouds would cost more than the network on a dense scan)
+        fitness, rmse, _ = evaluate_registration(downsample(source, voxel)[0], downsample(target, voxel)[0], T,
+                                                 2.0 * voxel)
         if not out.converged:
             warnings.warn("MT-PCR found too few or degenerate correspondences; the pose is unreliable",
                           ConvergenceWarning, stacklevel=3)
