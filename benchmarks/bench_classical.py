@@ -161,6 +161,52 @@ def summarise(rows, engine, scan=None):
     }
 
 
+MANY_PAIRS = 100
+
+
+def many_pairs(num_pairs: int = MANY_PAIRS) -> str:
+    """Pairs per minute of ``predict_many`` on ``num_pairs`` pairs: a plain loop on one thread against
+    ``n_jobs=2`` (two worker processes of one thread each), for pcreg's FPFH + RANSAC + ICP and MT-PCR + ICP,
+    with the largest difference between the two sets of transforms (Markdown)."""
+    import numba
+    import torch
+
+    from pcreg.data import ScanPairs, load_lidar_pair
+    from pcreg.registration import FPFHRansacRegistrator, ICPRegistrator, MTPCRRegistrator, RegistrationPipeline
+
+    pairs = list(ScanPairs(load_lidar_pair().target, num_pairs=num_pairs, random_state=0))
+    methods = {"pcreg FPFH + RANSAC + ICP": FPFHRansacRegistrator(voxel_size=0.3, random_state=0),
+               "MT-PCR + ICP": RegistrationPipeline([
+                   ("mtpcr", MTPCRRegistrator.from_pretrained(verbose=0, voxel_size=0.3)),
+                   ("icp", ICPRegistrator(voxel_size=0.3))])}
+    threads = torch.get_num_threads(), numba.get_num_threads()
+    torch.set_num_threads(1)
+    numba.set_num_threads(1)
+    rows = []
+    try:
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for name, reg in methods.items():
+                reg.predict_many(pairs[:1])  # warm-up
+                t0 = time.perf_counter()
+                loop = reg.predict_many(pairs)
+                t1 = time.perf_counter()
+                parallel = reg.predict_many(pairs, n_jobs=2)
+                t2 = time.perf_counter()
+                rows.append([name, num_pairs, f"{60 * num_pairs / (t1 - t0):.0f}", f"{60 * num_pairs / (t2 - t1):.0f}",
+                             f"{(t1 - t0) / (t2 - t1):.2f}x", f"{float(np.abs(loop - parallel).max()):.1g}"])
+    finally:
+        torch.set_num_threads(threads[0])
+        numba.set_num_threads(threads[1])
+    return (f"`predict_many` on {num_pairs} `ScanPairs` views of the bundled LiDAR scan (voxel 0.3 m): a loop on "
+            "one thread against `n_jobs=2`, two worker processes of one thread each, their start included "
+            "(`pcreg register --pairs --jobs 2` runs the same code).\n\n"
+            + markdown_table(["method", "pairs", "loop, 1 thread (pairs / min)", "n_jobs=2 (pairs / min)",
+                              "speed-up", "max difference of the transforms"], rows) + "\n")
+
+
 def report(pairs, rows, scans, command: str, write: bool = True) -> str:
     s = {e: summarise(rows, e) for e in ENGINES}
     ratio = s["pcreg"]["time"] / s["open3d"]["time"]
@@ -191,8 +237,6 @@ def report(pairs, rows, scans, command: str, write: bool = True) -> str:
                                        for r in rows if r["engine"] == e])) for e in ENGINES}
     front = {e: 1e3 * float(np.median([sum(r["stages"][k] for k in ("downsample", "normals", "features"))
                                         for r in rows if r["engine"] == e])) for e in ENGINES}
-    verdict_recall = "met" if s["pcreg"]["recall"] >= s["open3d"]["recall"] else "MISSED"
-    verdict_time = "met" if ratio <= 1.0 else "MISSED"
     body = (
         f"{len(pairs)} pairs from {len(scans)} real scans (overlap {min(overlaps):.0%}-{max(overlaps):.0%}), "
         f"registration voxel = max(scan diagonal / {VOXEL_DIVISOR:g}, {MIN_RATIO:g} resampling voxels); "
@@ -200,8 +244,7 @@ def report(pairs, rows, scans, command: str, write: bool = True) -> str:
         f"RTE < {RTE_MAX_VOXELS:g} voxels. Same features, voxel and thresholds on both sides "
         "(see the script's docstring).\n\n"
         f"{main}\n\n"
-        f"Targets: pcreg recall >= Open3D's: **{verdict_recall}** ({s['pcreg']['recall']:.1%} vs "
-        f"{s['open3d']['recall']:.1%}); pcreg time <= 1.0x Open3D's: **{verdict_time}** ({ratio:.2f}x).\n\n"
+        f"pcreg's median time per pair is {ratio:.2f}x Open3D's.\n\n"
         f"Per scan (pcreg / Open3D):\n\n{scan_table}\n\n"
         "Median stage times (Open3D matches features inside its RANSAC call, so its matching row is 0; "
         "downsampling, normals and features are shared code):\n\n"
@@ -210,6 +253,8 @@ def report(pairs, rows, scans, command: str, write: bool = True) -> str:
         f"{front['open3d']:.1f} ms (Open3D run); the part that differs (matching + RANSAC + ICP): "
         f"{back['pcreg']:.1f} ms for pcreg against {back['open3d']:.1f} ms for Open3D.\n"
     )
+    if write:
+        body += "\n### Many pairs\n\n" + many_pairs()
     if write:
         write_report("classical", "Classical registration: pcreg vs Open3D", command, body)
     else:

@@ -1,8 +1,9 @@
 """Registering many pairs on several processes: ``predict_many(n_jobs=...)`` and ``pcreg register --jobs``.
 
-Each worker process (``spawn``: no fork of a process that already runs numba or OpenMP threads) receives the
-Registrator once, runs torch and numba on one thread, and registers the pairs it is sent; results come back
-in input order. A pair's result depends only on the Registrator and the pair (an int ``random_state`` is
+Each worker process receives the Registrator once, runs torch and numba on one thread, and registers the
+pairs it is sent; results come back in input order. Workers come from a ``forkserver`` (``spawn`` where
+there is none): never a fork of the caller, whose numba or OpenMP threads may hold locks; the server imports
+pcreg's registration layer (and torch, when the caller runs it) once, so workers start without importing. A pair's result depends only on the Registrator and the pair (an int ``random_state`` is
 reseeded on every ``register`` call), so it is the same as in a one-at-a-time loop on one thread.
 """
 
@@ -130,13 +131,27 @@ def register_each(registrator: BaseRegistrator, pairs: Sequence[Any], *, n_jobs:
             yield _work_here(registrator, _Load(pairs, i, voxel), i)
         return
     _check_seeds(registrator)
-    import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     payload = pickle.dumps(registrator)
-    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+    with ProcessPoolExecutor(jobs, mp_context=_context(), initializer=_init_worker,
                              initargs=(payload,)) as pool:
         yield from pool.map(_work, ((i, _Load(pairs, i, voxel)) for i in range(len(pairs))), chunksize=1)
+
+
+def _context():
+    """The forkserver context (``spawn`` where there is none); its server imports what workers need, once."""
+    import multiprocessing as mp
+    import sys
+
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    preload = ["numba", "pcreg.registration", "pcreg.ops", "pcreg.features", "pcreg.solvers"]
+    if "torch" in sys.modules:  # this process runs torch: so will the workers (learned methods)
+        preload += ["torch", "pcreg.nn", "pcreg.models"]
+    ctx.set_forkserver_preload(preload)  # takes effect when the server first starts
+    return ctx
 
 
 def _work_here(registrator: BaseRegistrator, load: _Load, index: int) -> tuple[int, Outcome]:
