@@ -53,17 +53,37 @@ def _compact3(v):
     return v
 
 
+_CHUNK = 4096  # points per prange chunk of the encoders (a fixed partition: results never depend on threads)
+
+
 @pjit
 def morton_encode_kernel(grid, ia, ib, ic, batch, shift, out):
-    """out[i] = morton(grid[i, ia], grid[i, ib], grid[i, ic]) | batch[i] << shift (batch may be empty)."""
+    """out[i] = morton(grid[i, ia], grid[i, ib], grid[i, ic]) | batch[i] << shift (batch may be empty).
+
+    Returns the bitwise OR of every grid value, per chunk of :data:`_CHUNK` points, so the caller can check
+    the range (a negative value sets the sign bit, one ``>= 2**depth`` a bit at or above ``depth``) without
+    another pass over the grid.
+    """
     n = grid.shape[0]
     g = grid.ravel()  # flat indexing lets LLVM vectorise the strided loads
     has_batch = batch.shape[0] == n
-    for i in prange(n):
-        code = (_spread3(g[3 * i + ia]) << 2) | (_spread3(g[3 * i + ib]) << 1) | _spread3(g[3 * i + ic])
-        if has_batch:
-            code |= batch[i] << shift
-        out[i] = code
+    nchunks = (n + _CHUNK - 1) // _CHUNK
+    seen = np.zeros(nchunks, dtype=np.int64)
+    for c in prange(nchunks):
+        s, e = c * _CHUNK, min(n, (c + 1) * _CHUNK)
+        acc = np.int64(0)
+        if has_batch:  # two loops rather than a branch per point: the branch-free one vectorises
+            for i in range(s, e):
+                x, y, z = g[3 * i + ia], g[3 * i + ib], g[3 * i + ic]
+                acc |= x | y | z
+                out[i] = (_spread3(x) << 2) | (_spread3(y) << 1) | _spread3(z) | (batch[i] << shift)
+        else:
+            for i in range(s, e):
+                x, y, z = g[3 * i + ia], g[3 * i + ib], g[3 * i + ic]
+                acc |= x | y | z
+                out[i] = (_spread3(x) << 2) | (_spread3(y) << 1) | _spread3(z)
+        seen[c] = acc
+    return seen
 
 
 @pjit
@@ -188,18 +208,29 @@ def _run_fsm(m, steps, table):
 
 @pjit
 def hilbert_encode_kernel(grid, ia, ib, ic, depth, table, batch, shift, out):
-    """out[i] = hilbert(grid[i, ia], grid[i, ib], grid[i, ic]) at ``depth`` | batch[i] << shift."""
+    """out[i] = hilbert(grid[i, ia], grid[i, ib], grid[i, ic]) at ``depth`` | batch[i] << shift.
+
+    Returns the per-chunk OR of the grid values, as :func:`morton_encode_kernel`.
+    """
     n = grid.shape[0]
     has_batch = batch.shape[0] == n
     steps = (depth + 2) // 3
     pad = 3 * (3 * steps - depth)  # zero levels appended below the last one, dropped from the output
     g = grid.ravel()
-    for i in prange(n):
-        m = (_spread3(g[3 * i + ia]) << 2) | (_spread3(g[3 * i + ib]) << 1) | _spread3(g[3 * i + ic])
-        code = _run_fsm(m << pad, steps, table) >> pad
-        if has_batch:
-            code |= batch[i] << shift
-        out[i] = code
+    nchunks = (n + _CHUNK - 1) // _CHUNK
+    seen = np.zeros(nchunks, dtype=np.int64)
+    for c in prange(nchunks):
+        acc = np.int64(0)
+        for i in range(c * _CHUNK, min(n, (c + 1) * _CHUNK)):
+            x, y, z = g[3 * i + ia], g[3 * i + ib], g[3 * i + ic]
+            acc |= x | y | z
+            m = (_spread3(x) << 2) | (_spread3(y) << 1) | _spread3(z)
+            code = _run_fsm(m << pad, steps, table) >> pad
+            if has_batch:
+                code |= batch[i] << shift
+            out[i] = code
+        seen[c] = acc
+    return seen
 
 
 @pjit
@@ -226,14 +257,27 @@ def hilbert_decode_kernel(codes, ia, ib, ic, depth, table, mask, out, batch_out)
 
 @pjit
 def axis_encode_kernel(grid, ia, ib, ic, depth, batch, shift, out):
+    """out[i] = grid[i, ia] << 2*depth | grid[i, ib] << depth | grid[i, ic]; returns the per-chunk OR."""
     n = grid.shape[0]
     g = grid.ravel()
     has_batch = batch.shape[0] == n
-    for i in prange(n):
-        code = (g[3 * i + ia] << (2 * depth)) | (g[3 * i + ib] << depth) | g[3 * i + ic]
+    nchunks = (n + _CHUNK - 1) // _CHUNK
+    seen = np.zeros(nchunks, dtype=np.int64)
+    for c in prange(nchunks):
+        s, e = c * _CHUNK, min(n, (c + 1) * _CHUNK)
+        acc = np.int64(0)
         if has_batch:
-            code |= batch[i] << shift
-        out[i] = code
+            for i in range(s, e):
+                x, y, z = g[3 * i + ia], g[3 * i + ib], g[3 * i + ic]
+                acc |= x | y | z
+                out[i] = (x << (2 * depth)) | (y << depth) | z | (batch[i] << shift)
+        else:
+            for i in range(s, e):
+                x, y, z = g[3 * i + ia], g[3 * i + ib], g[3 * i + ic]
+                acc |= x | y | z
+                out[i] = (x << (2 * depth)) | (y << depth) | z
+        seen[c] = acc
+    return seen
 
 
 @pjit
@@ -256,13 +300,23 @@ def axis_decode_kernel(codes, ia, ib, ic, depth, out, batch_out):
 # ---------------------------------------------------------------------------------------------------------
 
 
+@jit(inline="always")
+def _nonfinite(x):
+    """1 if ``x`` is NaN or infinite (x - x is NaN exactly then), else 0; branch-free."""
+    return np.int64((x - x) != 0.0)
+
+
 @jit
 def batch_bounds_kernel(points, batch, n_batches):
-    """Per-cloud (min, max) of the points, shape (n_batches, 3) each; rows of absent clouds stay +inf/-inf."""
+    """Per-cloud (min, max) of the points, shape (n_batches, 3) each, and the count of NaN/inf values.
+
+    Rows of absent clouds stay +inf/-inf. The count lets the caller skip a separate finiteness scan.
+    """
     lo = np.full((n_batches, 3), np.inf)
     hi = np.full((n_batches, 3), -np.inf)
     p = points.ravel()
     n = points.shape[0]
+    bad = np.int64(0)
     if batch.shape[0] != n:  # one cloud: branch-free min/max that LLVM vectorises
         lx, ly, lz = np.inf, np.inf, np.inf
         hx, hy, hz = -np.inf, -np.inf, -np.inf
@@ -270,18 +324,20 @@ def batch_bounds_kernel(points, batch, n_batches):
             x, y, z = p[3 * i], p[3 * i + 1], p[3 * i + 2]
             lx, ly, lz = min(lx, x), min(ly, y), min(lz, z)
             hx, hy, hz = max(hx, x), max(hy, y), max(hz, z)
+            bad += _nonfinite(x) + _nonfinite(y) + _nonfinite(z)
         lo[0, 0], lo[0, 1], lo[0, 2] = lx, ly, lz
         hi[0, 0], hi[0, 1], hi[0, 2] = hx, hy, hz
-        return lo, hi
+        return lo, hi, bad
     for i in range(n):
         b = batch[i]
         for j in range(3):
             v = p[3 * i + j]
+            bad += _nonfinite(v)
             if v < lo[b, j]:
                 lo[b, j] = v
             if v > hi[b, j]:
                 hi[b, j] = v
-    return lo, hi
+    return lo, hi, bad
 
 
 @pjit
@@ -307,6 +363,29 @@ def quantize_kernel(points, batch, origin, grid_size, out):
             b = batch[i]
             for j in range(3):
                 o[3 * i + j] = np.int64(np.floor((p[3 * i + j] - origin[b, j]) / grid_size))
+
+
+@pjit
+def quantize_morton_kernel(points, origin, grid_size, ia, ib, ic, out):
+    """morton(quantize(points)) for one cloud, without the (N, 3) grid in memory.
+
+    Per chunk of :data:`_CHUNK` points the cells go to a small buffer with the expression and the loop
+    shape of :func:`quantize_kernel` (so the cells are the same, bit for bit), then are encoded from it.
+    """
+    n = points.shape[0]
+    p = points.ravel()
+    tile = np.empty(3 * _CHUNK)
+    for k in range(3 * _CHUNK):
+        tile[k] = origin[0, k % 3]
+    nchunks = (n + _CHUNK - 1) // _CHUNK
+    for c in prange(nchunks):
+        s, e = c * _CHUNK, min(n, (c + 1) * _CHUNK)
+        cells = np.empty(3 * _CHUNK, dtype=np.int64)
+        for k in range(3 * (e - s)):
+            cells[k] = np.int64(np.floor((p[3 * s + k] - tile[k]) / grid_size))
+        for i in range(e - s):
+            x, y, z = cells[3 * i + ia], cells[3 * i + ib], cells[3 * i + ic]
+            out[s + i] = (_spread3(x) << 2) | (_spread3(y) << 1) | _spread3(z)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -421,25 +500,160 @@ def unpack_and_fix_ties_kernel(packed, keys, shift, nb, out):
         start = end
 
 
+_MSD_TOP_BITS = 8  # first pass: 256 buckets (their write streams stay in L1)
+_MSD_MAX_BITS = 13  # widest digit of the in-cache passes
+_MSD_EXTRA_BITS = 2  # digit width = log2(node size) + 2: about 4 buckets per key, so buckets hold 0-1 keys
+_MSD_LEAF = 16  # buckets up to this size are finished by insertion sort
+
+
+@jit(inline="always")
+def _insertion_sort(w, s, e):
+    for x in range(s + 1, e):
+        v = w[x]
+        y = x - 1
+        while y >= s and w[y] > v:
+            w[y + 1] = w[y]
+            y -= 1
+        w[y + 1] = v
+
+
+@jit
+def msd_argsort_kernel(keys, bits, nb, order, a, b):
+    """Stable argsort of non-negative ``keys`` (< 2**bits) into ``order``, by most-significant-digit radix.
+
+    The first pass scatters ``(key & low) << nb | index`` by the top 8 bits (``low`` = the other
+    ``bits - 8`` bits, which must fit with the ``nb`` index bits in 63), so every later key is unique and
+    its plain order is the stable order. Each bucket is then scattered by its next digit, sized to give
+    about four buckets per key, and finished by an insertion sort over the whole bucket range (the digit
+    buckets are already in order, so only keys sharing a digit move); buckets larger than 16 after a digit
+    recurse instead. ``a`` and ``b`` are scratch arrays of ``len(keys)``.
+    """
+    n = keys.shape[0]
+    imask = (np.int64(1) << nb) - 1
+    r1 = min(_MSD_TOP_BITS, bits)
+    low = bits - r1
+    lmask = (np.int64(1) << low) - 1
+    nt = 1 << r1
+    cnt = np.zeros(nt + 1, dtype=np.int64)
+    for i in range(n):
+        cnt[(keys[i] >> low) + 1] += 1
+    for q in range(nt):
+        cnt[q + 1] += cnt[q]
+    offs = cnt[:nt].copy()
+    for i in range(n):
+        k = keys[i]
+        d = k >> low
+        j = offs[d]
+        offs[d] = j + 1
+        a[j] = ((k & lmask) << nb) | i
+    nbmax = 1 << _MSD_MAX_BITS
+    # (start, end, in b?, unsorted low bits); each node pushes at most nbmax children, depth <= 63
+    stack = np.empty((nt + 64 * nbmax, 4), dtype=np.int64)
+    top = 0
+    for q in range(nt):
+        s, e = cnt[q], cnt[q + 1]
+        if e - s > _MSD_LEAF and low > 0:
+            stack[top, 0], stack[top, 1], stack[top, 2], stack[top, 3] = s, e, 0, low
+            top += 1
+        else:
+            if low > 0:
+                _insertion_sort(a, s, e)
+            for x in range(s, e):
+                order[x] = a[x] & imask
+    h = np.zeros(nbmax + 1, dtype=np.int64)
+    while top > 0:
+        top -= 1
+        s, e, inb, rem = stack[top, 0], stack[top, 1], stack[top, 2], stack[top, 3]
+        if inb == 0:
+            src, dst = a, b
+        else:
+            src, dst = b, a
+        m = e - s
+        lg = 0
+        while (np.int64(1) << (lg + 1)) <= m:
+            lg += 1
+        r = min(lg + _MSD_EXTRA_BITS, _MSD_MAX_BITS, rem)
+        sh = nb + rem - r
+        dm = (np.int64(1) << r) - 1
+        nbk = 1 << r
+        for q in range(nbk + 1):
+            h[q] = 0
+        for x in range(s, e):
+            h[((src[x] >> sh) & dm) + 1] += 1
+        nrem = rem - r
+        mx = 0
+        for q in range(1, nbk + 1):
+            mx = max(mx, h[q])
+        if mx == m:  # one digit value: nothing moves
+            if nrem > 0:
+                stack[top, 0], stack[top, 1], stack[top, 2], stack[top, 3] = s, e, inb, nrem
+                top += 1
+            else:
+                for x in range(s, e):
+                    order[x] = src[x] & imask
+            continue
+        h[0] = s
+        for q in range(nbk):
+            h[q + 1] += h[q]
+        for x in range(s, e):
+            v = src[x]
+            d = (v >> sh) & dm
+            j = h[d]
+            h[d] = j + 1
+            dst[j] = v
+        if nrem > 0:
+            if mx <= _MSD_LEAF:
+                _insertion_sort(dst, s, e)
+            else:
+                cs = s
+                for q in range(nbk):
+                    ce = h[q]  # after the scatter h[q] is the end of bucket q
+                    if ce - cs > _MSD_LEAF:
+                        stack[top, 0], stack[top, 1], stack[top, 2], stack[top, 3] = cs, ce, 1 - inb, nrem
+                        top += 1
+                    elif ce - cs > 1:
+                        _insertion_sort(dst, cs, ce)
+                    cs = ce
+        for x in range(s, e):
+            order[x] = dst[x] & imask
+
+
 _MAX_TIE_BITS = 12
 
 
-def stable_argsort(keys: np.ndarray, budget: int = 63, out: np.ndarray | None = None) -> np.ndarray:
+def stable_argsort(
+    keys: np.ndarray,
+    budget: int = 63,
+    out: np.ndarray | None = None,
+    scratch: np.ndarray | None = None,
+    scratch2: np.ndarray | None = None,
+) -> np.ndarray:
     """Stable argsort of non-negative int64 ``keys``.
 
-    Packs ``(keys >> shift) << nb | index`` into ``budget`` bits (nb = bits of the largest index) and sorts
-    those unique keys with ``np.sort`` (vectorised); the ``shift`` low bits that did not fit are then
-    resolved inside each run of equal high bits. When more than 12 bits would not fit it uses the LSD radix
-    sort instead. The result is unique (ties keep index order), so it does not depend on the method.
+    With the default ``budget`` (63 bits) and when ``bits(max key) - 8 + bits(N - 1) <= 63`` it runs
+    :func:`msd_argsort_kernel` (``scratch``, ``scratch2``: optional int64 arrays of ``len(keys)``, distinct
+    from ``keys`` and ``out``, to reuse memory between calls).
+    Otherwise it packs ``(keys >> shift) << nb | index`` into ``budget`` bits (nb = bits of the largest
+    index) and sorts those unique keys with ``np.sort`` (vectorised); the ``shift`` low bits that did not
+    fit are then resolved inside each run of equal high bits. When more than 12 bits would not fit it uses
+    the LSD radix sort instead. The result is unique (ties keep index order), so it does not depend on the
+    method.
     """
     n = keys.shape[0]
     if out is None:
         out = np.empty(n, dtype=np.int64)
     if n == 0:
         return out
-    budget = min(budget, 63)  # the packed keys must stay non-negative int64
     bits = max(1, int(keys.max()).bit_length())
     nb = max(1, int(n - 1).bit_length())
+    if budget >= 63 and bits - min(_MSD_TOP_BITS, bits) + nb <= 63:
+        if scratch is None or scratch.shape[0] != n:
+            scratch = np.empty(n, dtype=np.int64)
+        if scratch2 is None or scratch2.shape[0] != n:
+            scratch2 = np.empty(n, dtype=np.int64)
+        msd_argsort_kernel(keys, bits, nb, out, scratch, scratch2)
+        return out
+    budget = min(budget, 63)  # the packed keys must stay non-negative int64
     shift = max(0, bits + nb - budget)
     if shift > _MAX_TIE_BITS or nb >= budget:
         out[:] = stable_argsort_kernel(keys, bits)

@@ -113,9 +113,24 @@ def _check_orders(order: Any) -> tuple[str, ...]:
     raise TypeError(f"order must be a str or a list/tuple of str from {', '.join(map(repr, ORDERS))}; got {order!r}")
 
 
-def _check_grid(grid: Any, depth: int, name: str = "grid") -> tuple[np.ndarray, ArrayKind]:
+def _check_grid(grid: Any, depth: int, name: str = "grid") -> tuple[np.ndarray, ArrayKind, bool]:
+    """(int64 grid, kind, whether its values were range-checked here).
+
+    A C-contiguous int64 (N, 3) array skips the value scan: the encoders OR every value they read and
+    :func:`_check_seen` checks that instead (one pass over the grid, not three).
+    """
     arr, kind = to_numpy(grid)
-    return check_grid(arr, depth, name), kind
+    if isinstance(arr, np.ndarray) and arr.dtype == np.int64 and arr.ndim == 2 and arr.shape[1] == 3 and arr.flags.c_contiguous:
+        return arr, kind, False
+    return check_grid(arr, depth, name), kind, True
+
+
+def _check_seen(seen: np.ndarray, grid: np.ndarray, depth: int, name: str = "grid") -> None:
+    """Raise check_grid's error if the OR of the grid values (per chunk, from an encoder) is out of range."""
+    if seen.size:
+        acc = int(np.bitwise_or.reduce(seen))
+        if acc < 0 or acc >> depth:
+            check_grid(grid, depth, name)  # raises, naming the value and its row
 
 
 def _check_codes(codes: Any, name: str = "codes") -> tuple[np.ndarray, ArrayKind]:
@@ -161,18 +176,19 @@ def _check_batch_budget(batch: np.ndarray, depth: int, name: str = "batch") -> N
 # ---------------------------------------------------------------------------------------------------------
 
 
-def _encode_np(grid: np.ndarray, order: str, depth: int, batch: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+def _encode_np(grid: np.ndarray, order: str, depth: int, batch: np.ndarray, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(codes, per-chunk OR of the grid values read) of a validated-shape int64 grid."""
     curve, ia, ib, ic = _ORDER_SPEC[order]
     if out is None:
         out = np.empty(grid.shape[0], dtype=np.int64)
     shift = 3 * depth
     if curve == "morton":
-        K.morton_encode_kernel(grid, ia, ib, ic, batch, shift, out)
+        seen = K.morton_encode_kernel(grid, ia, ib, ic, batch, shift, out)
     elif curve == "hilbert":
-        K.hilbert_encode_kernel(grid, ia, ib, ic, depth, K.hilbert_tables()[0], batch, shift, out)
+        seen = K.hilbert_encode_kernel(grid, ia, ib, ic, depth, K.hilbert_tables()[0], batch, shift, out)
     else:
-        K.axis_encode_kernel(grid, ia, ib, ic, depth, batch, shift, out)
-    return out
+        seen = K.axis_encode_kernel(grid, ia, ib, ic, depth, batch, shift, out)
+    return out, seen
 
 
 def _decode_np(codes: np.ndarray, order: str, depth: int, batch_out: np.ndarray = _EMPTY) -> np.ndarray:
@@ -229,13 +245,16 @@ def encode(grid: Any, order: str = "z", depth: int = 16, batch: Any = None) -> A
     """
     order = _check_order(order)
     depth = _check_depth(depth)
-    grid, kind = _check_grid(grid, depth)
+    grid, kind, checked = _check_grid(grid, depth)
     if batch is None:
         b = _EMPTY
     else:
         b = _check_batch(batch, grid.shape[0])
         _check_batch_budget(b, depth)
-    return kind.wrap(_encode_np(grid, order, depth, b))
+    codes, seen = _encode_np(grid, order, depth, b)
+    if not checked:
+        _check_seen(seen, grid, depth)
+    return kind.wrap(codes)
 
 
 def decode(codes: Any, order: str = "z", depth: int = 16) -> Tuple[Array, Array]:
@@ -442,10 +461,20 @@ def _world_cells(native: Any, pts: np.ndarray, grid_size: float, b: np.ndarray, 
     return cells - low[b], low
 
 
-def _quantize_np(points: Any, grid_size: Any, depth: Any, batch: Any, cell_alignment: Any = "cloud"):
-    """Validated numpy quantization: (grid, depth, grid_size, origin, batch or _EMPTY, kind)."""
+def _quantize_np(points: Any, grid_size: Any, depth: Any, batch: Any, cell_alignment: Any = "cloud", materialize: bool = True):
+    """Validated numpy quantization: (grid, depth, grid_size, origin, batch or _EMPTY, kind).
+
+    With ``materialize=False`` and ``cell_alignment="cloud"`` the grid is not computed: ``grid`` is None
+    and a 7th item ``(points, lo)`` gives what :func:`_kernels.quantize_encode_kernel` needs to encode the
+    same cells directly (7th item None when the grid was materialized anyway).
+    """
     native, kind = to_numpy(points)
-    pts = check_points(native, "points")
+    fast = (
+        isinstance(native, np.ndarray) and native.dtype == np.float64 and native.ndim == 2
+        and native.shape[1] == 3 and native.shape[0] >= 1 and native.flags.c_contiguous
+    )
+    # the common case skips check_points' finiteness scan: the bounds pass below counts NaN/inf itself
+    pts = native if fast else check_points(native, "points")
     n = pts.shape[0]
     alignment = _check_alignment(cell_alignment)
     if depth is not None:
@@ -473,7 +502,9 @@ def _quantize_np(points: Any, grid_size: Any, depth: Any, batch: Any, cell_align
                 f"batch ids go up to {n_batches - 1} for only {n} points; renumber the clouds 0..B-1, "
                 "e.g. batch = np.unique(batch, return_inverse=True)[1]"
             )
-    lo, hi = K.batch_bounds_kernel(pts, b, n_batches)
+    lo, hi, nonfinite = K.batch_bounds_kernel(pts, b, n_batches)
+    if nonfinite:
+        check_points(native, "points")  # raises, with the count and the first row
     present = np.isfinite(lo[:, 0])
     extent = float((hi[present] - lo[present]).max())
     if grid_size is None:
@@ -502,10 +533,12 @@ def _quantize_np(points: Any, grid_size: Any, depth: Any, batch: Any, cell_align
     if alignment == "world":
         corner = low.astype(np.float64) * grid_size
         origin = corner[0].copy() if batch is None else np.where(present[:, None], corner, np.nan)
-        return grid, depth, grid_size, origin, b, kind
+        return (grid, depth, grid_size, origin, b, kind) + (() if materialize else (None,))
+    origin = lo[0].copy() if batch is None else np.where(present[:, None], lo, np.nan)
+    if not materialize:
+        return None, depth, grid_size, origin, b, kind, (pts, lo)
     grid = np.empty((n, 3), dtype=np.int64)
     K.quantize_kernel(pts, b, lo, grid_size, grid)
-    origin = lo[0].copy() if batch is None else np.where(present[:, None], lo, np.nan)
     return grid, depth, grid_size, origin, b, kind
 
 
@@ -651,15 +684,25 @@ def serialize(
         True
     """
     orders = _check_orders(order)
-    grid, depth, grid_size, _, b, kind = _quantize_np(points, grid_size, depth, batch, cell_alignment)
+    grid, depth, grid_size, _, b, kind, fused = _quantize_np(points, grid_size, depth, batch, cell_alignment, materialize=False)
     _check_batch_budget(b, depth)
-    n = grid.shape[0]
+    n = b.shape[0] if b.shape[0] else (grid.shape[0] if grid is not None else fused[0].shape[0])
     k = len(orders)
     codes = np.empty((k, n), dtype=np.int64)
     perm = np.empty((k, n), dtype=np.int64)
     inverse = np.empty((k, n), dtype=np.int64)
+    scratch = np.empty(n, dtype=np.int64)
     for i, name in enumerate(orders):
-        _encode_np(grid, name, depth, b, out=codes[i])
-        K.stable_argsort(codes[i], out=perm[i])
+        curve, ia, ib, ic = _ORDER_SPEC[name]
+        if grid is None and curve == "morton" and b.shape[0] == 0:
+            # one pass from the points to the codes: the cells quantize would give, never stored
+            K.quantize_morton_kernel(fused[0], fused[1], grid_size, ia, ib, ic, codes[i])
+        else:
+            if grid is None:
+                grid = np.empty((n, 3), dtype=np.int64)
+                K.quantize_kernel(fused[0], b, fused[1], grid_size, grid)
+            _encode_np(grid, name, depth, b, out=codes[i])
+        # inverse[i] doubles as the sort's second scratch array before it is filled
+        K.stable_argsort(codes[i], out=perm[i], scratch=scratch, scratch2=inverse[i])
         K.inverse_permutation_kernel(perm[i], inverse[i])
     return Serialization(kind.wrap(codes), kind.wrap(perm), kind.wrap(inverse), depth, orders, grid_size)

@@ -266,3 +266,26 @@ def test_argsorts_large(kind):
     assert np.array_equal(stable_argsort_kernel(keys, 52), ref)
     assert np.array_equal(stable_argsort(keys), ref)
     assert np.array_equal(stable_argsort(keys, budget=52), ref)
+
+
+@pytest.mark.parametrize("kind", ("uniform48", "few-values", "clustered", "nested-pairs", "all-equal", "descending"))
+def test_msd_argsort_matches_stable_argsort(kind):
+    """The default path of stable_argsort (MSD radix on packed keys) on distributions that take each branch."""
+    rng = np.random.default_rng(11)
+    n = 200_000
+    if kind == "uniform48":
+        keys = rng.integers(0, 1 << 48, size=n)
+    elif kind == "few-values":
+        keys = rng.integers(0, 5, size=n) << 40
+    elif kind == "clustered":  # big buckets after the top digit and after the next ones: the recursion
+        keys = (rng.integers(0, 3, size=n) << 45) | (rng.integers(0, 7, size=n) << 30) | rng.integers(0, 1 << 12, size=n)
+    elif kind == "nested-pairs":
+        keys = (rng.integers(0, 2, size=n) << 40) | (rng.integers(0, 2, size=n) << 20) | rng.integers(0, 3, size=n)
+    elif kind == "all-equal":
+        keys = np.full(n, 123456789, dtype=np.int64)
+    else:
+        keys = np.arange(n, dtype=np.int64)[::-1].copy()
+    ref = np.argsort(keys, kind="stable")
+    assert np.array_equal(stable_argsort(keys), ref)
+    scratch, scratch2, out = (np.empty(n, dtype=np.int64) for _ in range(3))
+    assert np.array_equal(stable_argsort(keys, out=out, scratch=scratch, scratch2=scratch2), ref)
