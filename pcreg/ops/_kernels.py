@@ -10,7 +10,9 @@ Building blocks:
 - a voxel hash: open addressing with linear probing over integer keys ``(cloud, ix, iy, iz)``; voxel ids
   are handed out in first-occurrence order, which makes them independent of the table layout;
 - a uniform grid of cells (cell size = radius) whose points are counting-sorted by cell id, for radius
-  search (27 cells per query);
+  search: 27 cells per query, every support in them read (``radius_search``), or, when the radius holds
+  many more supports than K, read ring by ring of cells (of edge radius or radius / 2) nearest first,
+  skipping the cells beyond the K-th distance found so far (``radius_search_rings``);
 - a kd-tree (median splits, leaves of a few points, per-node bounding boxes) for k-nearest neighbours,
   searched with the node boxes (``kdtree_knn``) or, for ICP's matching (``kdtree_track_nearest``), with the
   split gaps (nanoflann-style incremental cell distances) and a per-query certificate that skips the search
@@ -321,12 +323,22 @@ def _write_sorted(bd, bi, c, out_idx, out_d2, i):
                 out_idx[i, r] = ia
                 out_d2[i, r] = da
         return
-    # large neighbourhoods: sort by index, then stably by distance (lexicographic order)
-    by_index = np.argsort(bi[:c])
-    by_dist = by_index[np.argsort(bd[:c][by_index], kind="mergesort")]
+    # large neighbourhoods: sort by distance, then an insertion pass puts equal distances in index order
+    # (the array is sorted but for runs of ties, so the pass is linear but for them)
+    by_dist = np.argsort(bd[:c])
+    sd = bd[:c][by_dist]
+    si = bi[:c][by_dist]
+    for a in range(1, c):
+        d = sd[a]
+        ia = si[a]
+        p = a
+        while p > 0 and sd[p - 1] == d and si[p - 1] > ia:
+            si[p] = si[p - 1]
+            p -= 1
+        si[p] = ia
     for a in range(min(c, k)):
-        out_idx[i, a] = bi[by_dist[a]]
-        out_d2[i, a] = bd[by_dist[a]]
+        out_idx[i, a] = si[a]
+        out_d2[i, a] = sd[a]
 
 
 @jit
@@ -458,6 +470,198 @@ def _insert(row_idx, row_d2, d2, idx):
         p -= 1
     row_d2[p] = d2
     row_idx[p] = idx
+
+# ---------------------------------------------------------------- radius search on a fine grid, ring by ring
+
+# Slack of the ring and cell lower bounds, in cells: covers the rounding of the cell coordinates (about 1e-7
+# cells at the largest allowed grids), so a neighbour is never skipped because of it.
+_RING_SLACK = 2e-6
+
+
+@jit
+def _lookup_ring(table, keys, voxel_offsets, start, b, cx, cy, cz, ring_off, lo, hi, rs, re, rd, nr):
+    """Append the non-empty cells at offsets ``ring_off[lo:hi]`` around (cx, cy, cz) to rs/re/rd; new count."""
+    mask = table.shape[0] - 1
+    vlo = voxel_offsets[b]
+    vhi = voxel_offsets[b + 1]
+    for a in range(lo, hi):
+        dx = ring_off[a, 0]
+        dy = ring_off[a, 1]
+        dz = ring_off[a, 2]
+        v = _lookup(table, keys, mask, vlo, vhi, b, cx + dx, cy + dy, cz + dz)
+        if v < 0:
+            continue
+        rs[nr] = start[v]
+        re[nr] = start[v + 1]
+        rd[nr, 0] = dx
+        rd[nr, 1] = dy
+        rd[nr, 2] = dz
+        nr += 1
+    return nr
+
+
+@jit
+def _axis_gap(d, lo, hi, cell, slack):
+    """Lower bound of the distance along one axis from a query to the cell at offset d (slack subtracted)."""
+    if d < 0:
+        g = (-d - 1) * cell + lo - slack
+    elif d > 0:
+        g = (d - 1) * cell + hi - slack
+    else:
+        return 0.0
+    return g if g > 0.0 else 0.0
+
+
+@jit
+def _count_within(bd, c, t):
+    n = 0
+    for a in range(c):
+        n += bd[a] <= t
+    return n
+
+
+@jit
+def _shrink(bd, bi, c, k, hi, target):
+    """Drop pairs of bd/bi[:c] (all with d2 <= hi, c > k) beyond a bound that keeps at least k: (new c, bound).
+
+    The bound t <= hi is searched (at most 8 counting passes, no comparison of pairs) so that between k and
+    ``target`` pairs have ``d2 <= t``, by interpolating the count linearly in d2 (exact for a uniform
+    surface density) between a bound known too small and one known large enough, then the pairs with
+    ``d2 <= t`` are kept in place, in order. The k nearest pairs are among those kept; ``t`` is an upper
+    bound of the k-th distance. Crowded ties (many equal distances) may keep more than ``target``.
+    """
+    goal = (k + target) // 2
+    lo = 0.0
+    nlo = 0
+    nhi = c
+    for _ in range(8):
+        if nhi <= target:
+            break
+        # linear interpolation of the count towards the goal, kept inside the bracket
+        f = (goal - nlo) / (nhi - nlo)
+        if f < 0.02:
+            f = 0.02
+        elif f > 0.98:
+            f = 0.98
+        t = lo + (hi - lo) * f
+        n = _count_within(bd, c, t)
+        if n >= k:
+            hi = t
+            nhi = n
+        else:
+            lo = t
+            nlo = n
+    if nhi < c:
+        m = 0
+        for a in range(c):
+            d = bd[a]
+            bd[m] = d
+            bi[m] = bi[a]
+            m += d <= hi
+        c = m
+    return c, hi
+
+
+@jit
+def _max_within(bd, c):
+    w = bd[0]
+    for a in range(1, c):
+        if bd[a] > w:
+            w = bd[a]
+    return w
+
+
+@pjit
+def radius_search_rings(
+    queries, qstart, qorder, qkeys, origins, cell, r2, ring_off, ring_end,
+    table, keys, voxel_offsets, start, order, sorted_points, out_idx, out_d2,
+):
+    """``radius_search`` (nearest order) on a grid finer than the radius, visiting cells ring by ring.
+
+    The grid cell is ``radius / s`` (a hair larger), so the radius is covered by the rings 0..s of cells
+    around a query's cell (Chebyshev distance in cells; ``ring_off[ring_end[m - 1]:ring_end[m]]`` are the
+    offsets of ring m, pre-filtered to the cells that can reach the radius). Each query collects the
+    supports within its current bound ``worst`` (``r2`` until K are found) and, after each ring, drops
+    those beyond a bound that keeps a little more than K (``_shrink``), ``worst`` becoming that bound
+    (an upper bound of the K-th distance); the rows are rank-sorted by (squared distance, index) at the
+    end (``_write_sorted``). It skips
+    the cells farther than ``worst`` and stops before ring m once the ring's lower bound ``(m - 1) cell``
+    exceeds it: with many more supports in the radius than K, only the cells near the query are read.
+    Bounds are lowered by a slack against the rounding of the cell coordinates and compared strictly, so
+    every support that could enter the row (ties included, which go to the smaller index) is read and the
+    answer is that of ``radius_search``. ``out_idx``/``out_d2`` are pre-set to padding/inf. The cells of a
+    ring are looked up once per query cell, when the first of its queries reaches that ring.
+    """
+    mq = qstart.shape[0] - 1
+    k = out_idx.shape[1]
+    nring = ring_end.shape[0]
+    ncell = ring_off.shape[0]
+    slack = _RING_SLACK * cell
+    for qc in prange(mq):
+        rs = np.empty(ncell, np.int64)
+        re = np.empty(ncell, np.int64)
+        rd = np.empty((ncell, 3), np.int64)
+        cend = np.zeros(nring, np.int64)
+        bd = np.empty(max(256, 2 * k))
+        bi = np.empty(max(256, 2 * k), np.int64)
+        b = qkeys[qc, 0]
+        cx = qkeys[qc, 1]
+        cy = qkeys[qc, 2]
+        cz = qkeys[qc, 3]
+        ox = cx * cell
+        oy = cy * cell
+        oz = cz * cell
+        looked = 0  # rings looked up so far
+        nr = 0
+        for t in range(qstart[qc], qstart[qc + 1]):
+            i = qorder[t]
+            qx, qy, qz, lx, hx, ly, hy, lz, hz = _query_in_cell(queries, i, origins, b, ox, oy, oz, cell)
+            worst = r2
+            c = 0
+            for m in range(nring):
+                if m >= 2:
+                    lb = (m - 1) * cell - slack
+                    if lb * lb > worst:
+                        break
+                if m >= looked:
+                    nr = _lookup_ring(table, keys, voxel_offsets, start, b, cx, cy, cz, ring_off,
+                                      ring_end[m - 1] if m > 0 else 0, ring_end[m], rs, re, rd, nr)
+                    cend[m] = nr
+                    looked = m + 1
+                for a in range(cend[m - 1] if m > 0 else 0, cend[m]):
+                    gx = _axis_gap(rd[a, 0], lx, hx, cell, slack)
+                    gy = _axis_gap(rd[a, 1], ly, hy, cell, slack)
+                    gz = _axis_gap(rd[a, 2], lz, hz, cell, slack)
+                    if gx * gx + gy * gy + gz * gz > worst:
+                        continue
+                    j0 = rs[a]
+                    j1 = re[a]
+                    if c + (j1 - j0) > bd.shape[0]:  # full: drop the farthest, else grow the buffers
+                        if c > k:
+                            c, worst = _shrink(bd, bi, c, k, worst, k + (k >> 3) + 1)
+                        if c + (j1 - j0) > bd.shape[0]:
+                            size = 2 * (c + (j1 - j0))
+                            nbd = np.empty(size)
+                            nbi = np.empty(size, np.int64)
+                            nbd[:c] = bd[:c]
+                            nbi[:c] = bi[:c]
+                            bd = nbd
+                            bi = nbi
+                    for j in range(j0, j1):
+                        ex = sorted_points[j, 0] - qx
+                        ey = sorted_points[j, 1] - qy
+                        ez = sorted_points[j, 2] - qz
+                        d2 = ex * ex + ey * ey + ez * ez
+                        bd[c] = d2
+                        bi[c] = order[j]
+                        c += d2 <= worst
+                if c > k + (k >> 3) + 1:
+                    c, worst = _shrink(bd, bi, c, k, worst, k + (k >> 3) + 1)
+                elif c >= k:
+                    worst = _max_within(bd, c)
+            if c > k + (k >> 4) + 1:  # fewer pairs to sort
+                c, worst = _shrink(bd, bi, c, k, worst, k + (k >> 4) + 1)
+            _write_sorted(bd, bi, c, out_idx, out_d2, i)
 
 
 @jit

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -57,17 +58,19 @@ class _Grid(NamedTuple):
     start: np.ndarray
     order: np.ndarray
     sorted_points: np.ndarray
+    extent: float  # largest per-axis extent of a support cloud
 
 
 def _build_grid(supports: np.ndarray, lengths: np.ndarray, radius: float) -> _Grid:
     offsets = offsets_of(lengths)
     lo, hi = K.cloud_bounds(supports, offsets)
-    check_grid_scale(float((hi - lo).max()), radius, "radius", "supports", _MAX_CELLS_PER_AXIS)
+    extent = float((hi - lo).max())
+    check_grid_scale(extent, radius, "radius", "supports", _MAX_CELLS_PER_AXIS)
     cell = radius * _CELL_MARGIN
     table, keys, voxel_offsets, start, order, sorted_points = K.build_grid(
         supports, offsets, lo, cell, K.table_capacity(supports.shape[0])
     )
-    return _Grid(offsets, lo, cell, table, keys, voxel_offsets, start, order, sorted_points)
+    return _Grid(offsets, lo, cell, table, keys, voxel_offsets, start, order, sorted_points, extent)
 
 
 def _group(queries: np.ndarray, lengths: np.ndarray, g: _Grid):
@@ -87,6 +90,99 @@ def radius_counts(
     """(Nq,) int64 number of supports (of the same cloud) within ``radius`` of each query; inputs validated."""
     g = _build_grid(supports, support_lengths, radius)
     return _count(queries, _group(queries, query_lengths, g), g, radius)
+
+
+# Strategy of radius_neighbors(order="nearest"), chosen from the expected number of supports in the radius,
+# estimated as pi * (mean number of supports in the radius-sized cell of a support): the uniform-grid
+# gather (read every support of the 27 cells, sort them) while it is at most _RINGS_FROM * K, the ring
+# search (keep the K nearest so far, skip the cells beyond the K-th) above, on a grid of cells radius / 2
+# from _FINE_FROM * K on when the queries are dense enough to share the lookups of the 125 cells.
+# All strategies give the same rows; the choice depends only on the data, never on the thread count.
+_RINGS_FROM = 1.25
+_FINE_FROM = 4.0
+_FINE_MIN_QUERIES_PER_CELL = 16.0
+STRATEGIES = ("gather", "rings", "rings2")
+
+
+@functools.lru_cache(maxsize=None)
+def _ring_offsets(s: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cell offsets within Chebyshev distance s, sorted by ring, that can come within s cells of a cell.
+
+    Returns (offsets (M, 3) int64, ring_end (s + 1,) int64: ring m is ``offsets[ring_end[m - 1]:ring_end[m]]``).
+    """
+    r = np.arange(-s, s + 1)
+    d = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+    keep = (np.maximum(np.abs(d) - 1, 0) ** 2).sum(axis=1) <= s * s  # cell-to-cell gap <= s cells
+    d = d[keep]
+    ring = np.abs(d).max(axis=1)
+    o = np.lexsort((d[:, 2], d[:, 1], d[:, 0], ring))
+    d, ring = np.ascontiguousarray(d[o], dtype=np.int64), ring[o]
+    end = np.searchsorted(ring, np.arange(s + 1), side="right").astype(np.int64)
+    d.flags.writeable = False
+    end.flags.writeable = False
+    return d, end
+
+
+def _choose_strategy(g: _Grid, groups, num_supports: int, num_queries: int, k: int) -> str:
+    """The strategy of :func:`_radius_arrays` for K = k (see ``_RINGS_FROM``)."""
+    counts = np.diff(g.start)
+    expected = np.pi * float(np.dot(counts, counts)) / max(num_supports, 1)
+    if expected <= _RINGS_FROM * k:
+        return "gather"
+    query_cells = groups[0].shape[0] - 1
+    if expected >= _FINE_FROM * k and num_queries >= _FINE_MIN_QUERIES_PER_CELL * query_cells:
+        return "rings2"
+    return "rings"
+
+
+def _radius_arrays(queries: np.ndarray, supports: np.ndarray, query_lengths: np.ndarray,
+                   support_lengths: np.ndarray, r: float, k: int | None, by_index: bool,
+                   strategy: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of :func:`radius_neighbors` on validated float64 arrays: (indices int64, squared distances).
+
+    ``strategy`` (one of ``STRATEGIES``, for tests; None chooses from the data) only changes the speed.
+    """
+    g = _build_grid(supports, support_lengths, r)
+    groups = _group(queries, query_lengths, g)
+    # the kernels test d2 <= r2; for floats, d2 < r * r is d2 <= the largest float below r * r
+    r2 = float(np.nextafter(r * r, 0.0)) if by_index else r * r
+    if k is None:
+        k = int(K.radius_count(queries, *groups, g.origins, g.cell, r2, g.table, g.keys, g.voxel_offsets, g.start,
+                               g.sorted_points).max()) if by_index else int(_count(queries, groups, g, r).max())
+    ns = supports.shape[0]
+    nq = queries.shape[0]
+    idx = np.full((nq, k), ns, dtype=np.int64)
+    d2 = np.full((nq, k), np.inf)
+    if k == 0:
+        return idx, d2
+    if by_index:
+        strategy = "gather"
+    elif strategy is None:
+        strategy = _choose_strategy(g, groups, ns, nq, k)
+    elif strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+    if strategy == "gather":
+        K.radius_search(
+            queries, *groups, g.origins, g.cell, r2,
+            g.table, g.keys, g.voxel_offsets, g.start, g.order, g.sorted_points,
+            idx, d2, by_index,
+        )
+        return idx, d2
+    # cells of r / 2 need twice as many cells per axis: too many (int32 cell coordinates) -> cells of r
+    s = 2 if strategy == "rings2" and g.extent * 2 <= r * _MAX_CELLS_PER_AXIS else 1
+    if s > 1:
+        cell = g.cell / s
+        table, keys, voxel_offsets, start, order, sorted_points = K.build_grid(
+            supports, g.offsets, g.origins, cell, K.table_capacity(ns)
+        )
+        groups = K.group_queries(queries, offsets_of(query_lengths), g.origins, cell, K.table_capacity(nq))
+        g = _Grid(g.offsets, g.origins, cell, table, keys, voxel_offsets, start, order, sorted_points, g.extent)
+    ring_off, ring_end = _ring_offsets(s)
+    K.radius_search_rings(
+        queries, *groups, g.origins, g.cell, r2, ring_off, ring_end,
+        g.table, g.keys, g.voxel_offsets, g.start, g.order, g.sorted_points, idx, d2,
+    )
+    return idx, d2
 
 
 def radius_neighbors(
@@ -124,8 +220,11 @@ def radius_neighbors(
     b. Indices stay global into the packed supports and the padding is the total number of supports.
 
     Implementation: a uniform grid of cells of edge ``radius`` over the supports (integer cell keys in an
-    open-addressing hash, points counting-sorted by cell), each query scanning its 27 surrounding cells;
-    queries run in parallel (numba ``prange``), each row computed independently, so the output does not
+    open-addressing hash, points counting-sorted by cell), each query scanning its 27 surrounding cells.
+    When the radius is expected to hold many more supports than K (from the grid's occupancy), the
+    nearest order instead reads the cells ring by ring around the query, skipping those beyond the K-th
+    distance found so far, on cells of edge ``radius / 2`` when very crowded: the same rows, faster.
+    Queries run in parallel (numba ``prange``), each row computed independently, so the output does not
     depend on the thread count.
 
     Args:
@@ -180,23 +279,8 @@ def radius_neighbors(
     return_distances = check_bool(return_distances, "return_distances")
     if order not in NEIGHBOR_ORDERS:
         raise ValueError(f"order must be one of {NEIGHBOR_ORDERS}, got {order!r}")
-    by_index = order == "index"
     ql, sl = prepare_pair_lengths(query_lengths, support_lengths, q.points.shape[0], s.points.shape[0])
-    g = _build_grid(s.points, sl, r)
-    groups = _group(q.points, ql, g)
-    # the kernels test d2 <= r2; for floats, d2 < r * r is d2 <= the largest float below r * r
-    r2 = float(np.nextafter(r * r, 0.0)) if by_index else r * r
-    if k is None:
-        k = int(K.radius_count(q.points, *groups, g.origins, g.cell, r2, g.table, g.keys, g.voxel_offsets, g.start,
-                               g.sorted_points).max()) if by_index else int(_count(q.points, groups, g, r).max())
-    ns = s.points.shape[0]
-    idx = np.full((q.points.shape[0], k), ns, dtype=np.int64)
-    d2 = np.full((q.points.shape[0], k), np.inf)
-    K.radius_search(
-        q.points, *groups, g.origins, g.cell, r2,
-        g.table, g.keys, g.voxel_offsets, g.start, g.order, g.sorted_points,
-        idx, d2, by_index,
-    )
+    idx, d2 = _radius_arrays(q.points, s.points, ql, sl, r, k, order == "index")
     indices = q.kind.wrap(idx)
     if not return_distances:
         return indices
