@@ -162,6 +162,12 @@ def test_train_writes_a_loadable_folder_that_evaluate_uses(tmp_path, capsys):
     assert code == 0
     record = json.loads((tmp_path / "v.json").read_text())["records"][0]
     assert record["num_coarse_correspondences"] > 0  # the chosen view's MT-PCR correspondences are scored
+    # no --voxel-size: each synthetic pair is registered at its own voxel, as train scales it
+    code = cli.main(["evaluate", "--method", "mtpcr", "--weights", str(out), "--data", "synthetic:4:5", "-q",
+                     "--json", str(tmp_path / "own.json")])
+    records = json.loads((tmp_path / "own.json").read_text())["records"]
+    assert code == 0 and [r["error"] for r in records] == [None] * 4
+    assert [r["voxel_size"] for r in records] == [0.025] * 4
 
 
 def test_train_takes_a_recipe_and_a_config_file(tmp_path, capsys):
