@@ -1,6 +1,6 @@
 """How MT-PCR's initial pose is chosen at inference: single SVD, pose hypotheses, RANSAC, each with and without ICP.
 
-The shipped weights (``MTPCRRegistrator.from_pretrained("cpu-small")``), the same network and the same
+The weights (``--weights``, default the recommended ``MTPCRRegistrator.from_pretrained()`` ones), the same network and the same
 pairs; only :class:`pcreg.models.config.InferenceConfig` changes (a training step never uses it):
 
 - **SVD**: ``pose="svd"``, one weighted SVD over the keypoint correspondences (CAST, as trained);
@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import sys
 import time
 import warnings
@@ -53,12 +52,12 @@ os.environ.setdefault("NUMBA_THREADING_LAYER", "omp")
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, markdown_table, set_threads, write_report  # noqa: E402
+from _common import markdown_table, set_threads, write_report  # noqa: E402
 from bench_accuracy import (BANDS, RRE_MAX, RTE_MAX_VOXELS, _configure, is_registered,  # noqa: E402
-                            make_pairs, pose_errors)
+                            load_mtpcr, make_pairs, pose_errors, recommended_weights, training_data_text,
+                            weights_folder)
 from bench_classical import _quiet_open3d  # noqa: E402
 
-WEIGHTS = "cpu-small"
 PROFILE_POINTS = 20_000  # points per cloud of the profile: random subsets of the bundled LiDAR pair
 PROFILE_STAGES = ("preprocess", "backbone", "keypoint detection", "coarse blocks", "spot selection",
                   "keypoint matching", "pose hypotheses", "fine matching", "fitness")
@@ -80,29 +79,17 @@ POSES = {
 BAND_KEYS = {"30-90": "30-90 %", "10-30": "10-30 %"}
 
 
-def training_data_text() -> str:
-    """The "Training data:" paragraph of the shipped weights' README, on one line."""
-    text = (ROOT / "pcreg" / "weights" / WEIGHTS / "README.md").read_text()
-    m = re.search(r"Training data:(.*?)(?=The resumable|\n\n)", text, flags=re.S)
-    if m is None:
-        raise RuntimeError(f"no 'Training data:' paragraph in the README of the {WEIGHTS!r} weights")
-    return " ".join(m.group(1).split())
+def make_methods(weights: str, threshold_voxels: float, filter_voxels: float):
+    """{pose name: RegistrationPipeline([("mtpcr", the weights with that inference), ("icp", ICP)])}."""
+    from pcreg.registration import ICPRegistrator, RegistrationPipeline
 
-
-def make_methods(threshold_voxels: float, filter_voxels: float):
-    """{pose name: RegistrationPipeline([("mtpcr", shipped weights with that inference), ("icp", ICP)])}."""
-    from pcreg.registration import ICPRegistrator, MTPCRRegistrator, RegistrationPipeline
-
-    base = MTPCRRegistrator.from_pretrained(WEIGHTS, verbose=0)
-    model_voxel = base.config.voxel_size
     ransac = dict(ransac_threshold=threshold_voxels, ransac_filter=filter_voxels)  # in model voxels
     methods = {}
     for name, (_, changes) in POSES.items():
-        config = base.config.replace(**{f"inference__{k}": v for k, v in {**ransac, **changes}.items()})
-        # config= (not config__inference__...) so that from_pretrained rebuilds the network with it
-        reg = MTPCRRegistrator.from_pretrained(WEIGHTS, verbose=0, config=config)
-        if reg.model_.config.inference != config.inference:
-            raise RuntimeError(f"{name}: the fitted network did not take the inference options {config.inference}")
+        inference = {**ransac, **changes}
+        reg = load_mtpcr(weights, **inference)
+        if any(getattr(reg._model_config().inference, k) != v for k, v in inference.items()):
+            raise RuntimeError(f"{name}: the network did not take the inference options {inference}")
         methods[name] = RegistrationPipeline([("mtpcr", reg), ("icp", ICPRegistrator(voxel_size=ICP_VOXEL))])
     return methods, ransac
 
@@ -147,7 +134,7 @@ def summarise(rows, pose, icp, band, dataset=None):
             "time": float(np.median([r["time"] for r in sel]))}
 
 
-def report(groups, rows, *, command: str, max_rotation: float, ransac: dict, model_voxel: float,
+def report(groups, rows, *, command: str, weights: str, max_rotation: float, ransac: dict, model_voxel: float,
            write: bool = True) -> str:
     import torch
 
@@ -165,8 +152,8 @@ def report(groups, rows, *, command: str, max_rotation: float, ransac: dict, mod
     header = ["overlap", "initial pose", "pairs", "recall", *(f"{d}: successes" for d in datasets),
               "median RRE (deg)", "median RTE (voxels)", "median time / pair (ms)"]
     body = (
-        f"Shipped weights `{WEIGHTS}` (`MTPCRRegistrator.from_pretrained(\"{WEIGHTS}\")`), trained on: "
-        f"{training_data_text()} Only `InferenceConfig` changes between rows.\n\n"
+        f"Weights `{weights}`, trained on: {training_data_text(weights_folder(weights))}. Only `InferenceConfig` "
+        "changes between rows.\n\n"
         f"Held-out test pairs of `bench_accuracy.py` (its `make_pairs`), rotations up to {max_rotation:g} degrees. "
         f"RANSAC: 50000 iterations, top 250, `ransac_threshold` "
         f"{ransac['ransac_threshold']:g} and `ransac_filter` {ransac['ransac_filter']:g} model voxels "
@@ -309,6 +296,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ransac-filter", type=float, default=4.0, help="keypoint filter distance, model voxels")
     ap.add_argument("--threads", type=int, default=1, help="torch and numba threads (default 1)")
     ap.add_argument("--quick", action="store_true", help="2 pairs per group, 30-90 %% only; no report written")
+    ap.add_argument("--weights", default=None,
+                    help="MT-PCR weights: a pretrained name or a saved folder (default: the recommended weights)")
     ap.add_argument("--profile", action="store_true",
                     help="instead: the per-stage profile of one register call, first call and peak memory "
                          "(writes docs/benchmarks/inference-profile.md unless --quick)")
@@ -319,9 +308,10 @@ def main(argv=None) -> int:
     _quiet_open3d()
     given = argv if argv is not None else sys.argv[1:]
     command = "python benchmarks/bench_inference.py" + (" " + " ".join(given) if given else "")
+    weights = args.weights or recommended_weights()
     if args.profile:
         set_threads(1)
-        body = profile(WEIGHTS, repeats=3 if args.quick else 7)
+        body = profile(weights, repeats=3 if args.quick else 7)
         print(body)
         if not args.quick:
             write_report("inference-profile", "MT-PCR inference, stage by stage", command, body)
@@ -329,12 +319,12 @@ def main(argv=None) -> int:
     per_group = 2 if args.quick else args.per_group
     bands = ("30-90 %",) if args.quick else tuple(BAND_KEYS[b] for b in args.bands)
     groups = make_pairs(per_group, args.max_rotation, bands=bands)
-    methods, ransac = make_methods(args.ransac_threshold, args.ransac_filter)
-    model_voxel = methods["svd"].named_steps["mtpcr"].config.voxel_size
+    methods, ransac = make_methods(weights, args.ransac_threshold, args.ransac_filter)
+    model_voxel = methods["svd"].named_steps["mtpcr"]._model_config().voxel_size
     t0 = time.perf_counter()
     rows = run(groups, methods)
     print(f"{len(rows)} results in {(time.perf_counter() - t0) / 60:.1f} minutes", flush=True)
-    body = report(groups, rows, command=command, max_rotation=args.max_rotation, ransac=ransac,
+    body = report(groups, rows, command=command, weights=weights, max_rotation=args.max_rotation, ransac=ransac,
                   model_voxel=model_voxel, write=not args.quick)
     if args.quick:
         print(body)
