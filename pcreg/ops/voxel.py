@@ -53,10 +53,12 @@ def estimate_voxel_size(*clouds: Any, cells: int = AUTO_CELLS,
         >>> plane = np.stack([u.ravel(), v.ravel(), np.zeros(u.size)], axis=1)  # 10 x 10, spacing 0.033
         >>> estimate_voxel_size(plane)  # 5000 voxels of about 100 / 5000 each: sqrt(0.02)
         0.143
-        >>> estimate_voxel_size(plane * 1000)  # the same cloud in millimetres
-        143.0
-        >>> estimate_voxel_size(plane[::30])  # 3000 points: 2 per voxel, 1500 voxels
-        0.262
+        >>> estimate_voxel_size(plane * 1000)  # the same cloud in millimetres (the search stops within 1 %)
+        144.0
+        >>> u, v = np.meshgrid(np.linspace(0, 10, 50), np.linspace(0, 10, 50))
+        >>> sparse = np.stack([u.ravel(), v.ravel(), np.zeros(u.size)], axis=1)  # 2500 points, spacing 0.2
+        >>> estimate_voxel_size(sparse)  # 1.5 points per voxel: about 1667 voxels of 100 / 1667 each
+        0.25
     """
     if not clouds:
         raise ValueError("estimate_voxel_size needs at least one cloud")
