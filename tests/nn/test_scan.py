@@ -224,3 +224,29 @@ def test_mixed_b_c_kinds():
     compare(x)
     x["C"] = torch.randn(2, 3, 13, generator=g, dtype=torch.float64)  # variable vs grouped
     compare(x)
+
+
+def test_fast_exp_and_log1p_accuracy():
+    """The float32 path's polynomial exp and log1p against numpy, over the ranges that occur."""
+    import numba
+    import numpy as np
+
+    @numba.njit
+    def ev(x, which):
+        o = np.empty(x.size)
+        for i in range(x.size):
+            o[i] = _scan_kernels._exp_poly(x[i]) if which == 0 else _scan_kernels._log1p_unit(x[i])
+        return o
+
+    # exp(δA) with δA <= 0 (and positive arguments up to expf's overflow), as float32 values
+    x = np.concatenate([np.linspace(-103.9, 0.0, 400_001), np.linspace(0.0, 88.7, 40_001)]).astype(np.float32)
+    x = x.astype(np.float64)
+    ref = np.exp(x)
+    assert np.max(np.abs(ev(x, 0) - ref) / ref) < 2.5e-9  # < 0.05 float32 ulp
+    special = np.array([np.nan, -np.inf, np.inf, -104.0, -1e30, 88.8, 1e30, 0.0])
+    got = ev(special, 0)
+    assert np.isnan(got[0]) and list(got[1:]) == [0.0, np.inf, 0.0, 0.0, np.inf, np.inf, 1.0]
+    e = np.concatenate([np.linspace(0.0, 1.0, 100_001), np.logspace(-300, 0, 1001)])
+    ref = np.log1p(e)
+    got = ev(e, 1)
+    assert got[0] == 0.0 and np.max(np.abs(got[1:] - ref[1:]) / ref[1:]) < 1e-11
