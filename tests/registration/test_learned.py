@@ -325,15 +325,16 @@ def test_unreadable_weights_file(tmp_path):
 
 
 def test_the_shipped_weights_give_the_demo_pose(lidar_pair):
-    """The shipped cpu-small network on the bundled pair: the pose the demo prints (RRE 0.38 deg, RTE 4.6 cm).
+    """The shipped cpu-small network on the bundled pair: RRE 0.31 deg, RTE 5.1 cm.
 
-    Pinned to 1e-6: a change of the CPU kernels' rounding (e.g. float64 sums in the fused ones) can move the
-    discrete choices of the pipeline and so the pose; re-pin only after checking it is still right.
+    Pinned to 1e-6: a change of the CPU kernels' rounding (e.g. float64 sums in the fused ones, or the scan's
+    float32 exp) can move the discrete choices of the pipeline and so the pose; re-pin only after checking it
+    is still right.
     """
     reg = MTPCRRegistrator.from_pretrained("cpu-small", verbose=0, device="cpu")
-    expected = np.array([[0.9999727010727, 0.007323118392378, -0.0009730940219015, 0.4537585377693],
-                         [-0.007320915348828, 0.9999706745148, 0.002248632954434, 0.1496794819832],
-                         [0.0009895325638354, -0.00224144756794, 0.9999970197678, -0.03323335945606],
+    expected = np.array([[9.9997562170029e-01, 6.9704139605165e-03, -3.8911943556741e-04, 4.4112268090248e-01],
+                         [-6.9716284051538e-03, 9.9997055530548e-01, -3.2112887129188e-03, 1.3742692768574e-01],
+                         [3.6672395071946e-04, 3.2139231916517e-03, 9.9999475479126e-01, -2.8100632131100e-02],
                          [0.0, 0.0, 0.0, 1.0]])
     T = reg.predict(lidar_pair.source, lidar_pair.target)
     assert rotation_error(T, lidar_pair.T_target_source) < 1.0
