@@ -28,10 +28,10 @@ logger = logging.getLogger(__name__)
 WEIGHTS_NAME = "weights.pt"
 """File of the network weights inside a saved MTPCRRegistrator folder (``torch.load(weights_only=True)``-safe)."""
 
-PRETRAINED = {"cpu-small": "cpu-small"}
+PRETRAINED = {"cpu-small": "cpu-small", "cpu-small-so3": "cpu-small-so3"}
 """Shipped weights by name: folders under ``pcreg/weights/`` written by :meth:`MTPCRRegistrator.save`."""
 
-RECOMMENDED = "cpu-small"
+RECOMMENDED = "cpu-small-so3"
 """The shipped weights that :meth:`MTPCRRegistrator.from_pretrained` loads with no name, and the command
 line's MT-PCR methods use: those with the most MT-PCR + ICP successes on the validation pairs (the selection
 rule of ``benchmarks/real_scans.json``)."""
@@ -282,7 +282,7 @@ class MTPCRRegistrator(BaseRegistrator):
             >>> MTPCRRegistrator.from_pretrained("no-such-model")
             Traceback (most recent call last):
               ...
-            ValueError: unknown pretrained model 'no-such-model'; available: ['cpu-small']
+            ValueError: unknown pretrained model 'no-such-model'; available: ['cpu-small', 'cpu-small-so3']
         """
         if not isinstance(name, str) or name not in PRETRAINED:
             raise ValueError(f"unknown pretrained model {name!r}; available: {sorted(PRETRAINED)}")

@@ -276,8 +276,10 @@ def icp(
     float64, with a minimum-norm solution along unconstrained directions). It stops, converged, when the
     update is small (rotation angle in radians plus translation over ``max_correspondence_distance`` below
     ``tolerance``) or when the inlier RMSE changes by less than ``tolerance`` relative to itself with the
-    inlier count unchanged, or when the estimate comes back to where it was two iterations before (a
-    2-cycle: the correspondences flip between two sets, both equally good). Running out of ``max_iterations``, or losing the correspondences needed for an
+    inlier count unchanged, either against the iteration before or against the one before that (the
+    objective has stopped falling: the correspondences flip between two sets, and the pose may still creep
+    along a direction the residuals do not see), or when the estimate comes back to where it was two
+    iterations before (a 2-cycle). Running out of ``max_iterations``, or losing the correspondences needed for an
     update (fewer than 3, or a degenerate set), gives ``converged=False`` and a
     :class:`~pcreg.exceptions.ConvergenceWarning`; the transform reached so far is returned.
 
@@ -392,6 +394,7 @@ def icp(
     iterations = 0
     eps = float(np.finfo(np.float64).eps)
     T_before_last = None
+    rmse_before_last, count_before_last = math.nan, -1
     while iterations < max_iterations:
         if count < 3:
             failure = f"only {count} source point(s) lie within max_correspondence_distance={max_dist} of the target"
@@ -414,11 +417,13 @@ def icp(
         count, rmse, cp, amax = match(T)
         step = _motion_size(delta, max_dist)
         same_rmse = count == prev_count and abs(prev_rmse - rmse) <= tolerance * max(prev_rmse, 1e-300)
+        same_rmse_2 = count == count_before_last and abs(rmse_before_last - rmse) <= tolerance * max(rmse, 1e-300)
         cycle = T_before_last is not None and _motion_size(T @ _invert_impl(T_before_last), max_dist) < tolerance
-        if step < tolerance or same_rmse or cycle:
+        if step < tolerance or same_rmse or same_rmse_2 or cycle:
             converged = True
             break
         T_before_last = T_last
+        rmse_before_last, count_before_last = prev_rmse, prev_count
 
     rows = np.flatnonzero(dist < max_dist)
     cols = idx[rows]
