@@ -145,12 +145,23 @@ def _phases(log: dict) -> list[dict]:
     return [*log.get("warm_start", []), log]
 
 
+def _stage_data(data: dict) -> str:
+    """A stage's training pairs, from its logged ``data``: counts, scans, rotations."""
+    scans = ", ".join(sorted(data.get("scans", []))) or "not logged"
+    rotation = ("uniform random rotations (SO(3))" if data.get("so3")
+                else f"rotations up to {data.get('max_rotation', 60.0):g} deg")
+    jitter = f", per-axis stretches {data['scale_jitter']}" if data.get("scale_jitter") else ""
+    return (f"{data.get('synthetic', '?')} SyntheticScenes + {data.get('scan', '?')} ScanPairs pairs per epoch "
+            f"(scans {scans}), {rotation}{jitter}")
+
+
 def write_curve(log: dict, args) -> None:
     """docs/benchmarks/training.md: the recipe and the per-epoch curve of the exported weights, every stage.
 
-    A stage is one run folder (``_phases``: a warm-started run lists its parent's first); its commands are in
-    ``training_log.json`` and the weights' README, not in the report.
+    A stage is one run folder (``_phases``: a warm-started run lists its parent's first), described from its
+    own logged data; its commands are in ``training_log.json`` and the weights' README, not in the report.
     """
+    name = args.export.name
     phases = _phases(log)
     rows = [row for k, ph in enumerate(phases, 1) for row in _curve_rows(ph["history"], k)]
     table = markdown_table(["stage", "epoch", "steps", "teacher forced", "lr", "loss", "coarse", "descriptor", "pose",
@@ -165,17 +176,16 @@ def write_curve(log: dict, args) -> None:
         drawn = (f"each epoch's pairs drawn afresh from {pool} times as many" if pool > 1
                  else "the same pairs every epoch")
         text.append(f"Stage {k} ({start}): {st['global_step']} steps ({st['epoch']} full epochs{partial}), "
-                    f"data seeds {seeds[0]} (synthetic) / {seeds[1]} (scans), {drawn}; "
+                    f"{_stage_data(data)}, data seeds {seeds[0]} (synthetic) / {seeds[1]} (scans), {drawn}; "
                     f"recipe `{json.dumps(ph['recipe'])}`.\n\n"
                     + "".join(f"From step {s} of stage {k} on: {v}.\n\n"
                               for s, v in ph.get("changes", {}).items()))
-    body = (f"Shipped `cpu-small` weights, trained on {args.num_synthetic} SyntheticScenes pairs + {args.num_scan} "
-            f"ScanPairs pairs per epoch (scans {', '.join(sorted(TRAIN_SCANS))}; rotations up to "
-            f"{args.max_rotation:g} deg, overlap 10-90 %). Validation: 24 held-out synthetic pairs (seed 11), "
-            f"RRE < 15 deg and RTE < 12 voxels. Each stage runs in chunks of `--hours`, resuming exactly from "
-            f"the `last.pt` of its run folder; the commands are in the weights' README.\n\n" + "".join(text) + f"{table}\n")
-    write_report("training", "Training curve of the shipped cpu-small weights",
-                 "python scripts/train_shipped_model.py --run runs/cpu-small --hours H  (then --export)", body)
+    body = (f"Shipped `{name}` weights (`pcreg/weights/{name}`), overlaps 10-90 % in every stage. Validation "
+            f"during training: 24 held-out synthetic pairs (seed 11), RRE < 15 deg and RTE < 12 voxels. Each "
+            f"stage runs in chunks of `--hours`, resuming exactly from the `last.pt` of its run folder; the commands "
+            f"are in the weights' README.\n\n" + "".join(text) + f"{table}\n")
+    write_report("training", f"Training curve of the shipped {name} weights",
+                 f"python scripts/train_shipped_model.py --run RUN ... --export pcreg/weights/{name}", body)
 
 
 def main(argv=None) -> int:
