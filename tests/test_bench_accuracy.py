@@ -122,13 +122,16 @@ def test_pairs_of_the_test_scans_in_their_units_at_their_voxels():
 
 def test_the_default_weights_and_their_training_data_are_named():
     bench, scans = _module("bench_accuracy"), _module("_scans")
-    assert bench.recommended_weights() == "cpu-small"
-    folder = bench.weights_folder("cpu-small")
-    assert (folder / "config.json").is_file()
-    text = bench.training_data_text(folder)
-    trained = bench.training_scans(folder)
-    assert trained and all(name in text for name in trained) and "rotations up to 60 deg" in text
-    assert not set(trained) & set(scans.scan_names("test"))
+    from pcreg.registration.learned import RECOMMENDED
+
+    assert bench.recommended_weights() == RECOMMENDED == "cpu-small-so3"
+    for name, rotation in (("cpu-small", "rotations up to 60 deg"), ("cpu-small-so3", "uniform SO(3) rotations")):
+        folder = bench.weights_folder(name)
+        assert (folder / "config.json").is_file()
+        text = bench.training_data_text(folder)
+        trained = bench.training_scans(folder)
+        assert trained and all(n in text for n in trained) and rotation in text
+        assert not set(trained) & (set(scans.scan_names("test")) | set(scans.scan_names("validation")))
     with pytest.raises(FileNotFoundError, match="neither a pretrained name"):
         bench.weights_folder("no-such-weights")
 
@@ -158,7 +161,7 @@ def test_quick_run_is_a_smoke_run_of_every_method_in_every_band(tmp_path):
     assert after == before, "a quick run must not rewrite docs/benchmarks/accuracy.md"
     text = out.read_text()
     assert text.startswith("<!-- Accuracy on the held-out test scans") and "--quick" in text
-    assert "Weights `cpu-small`" in text and "real scans: autzen" in text and "real_scans.json" in text
+    assert "Weights `cpu-small-so3`" in text and "real scans: autzen" in text and "real_scans.json" in text
     assert all(name in text for name in scans.scan_names("test"))
     for band in ("30-90 %, rotation <= 60 deg", "10-30 %, rotation <= 60 deg", "30-90 %, any rotation"):
         for method in bench.METHODS:
