@@ -85,9 +85,22 @@ def _init_worker(payload: bytes) -> None:
     _WORKER["registrator"] = registrator
 
 
-def _work(task: tuple[int, _Load]) -> tuple[int, Outcome]:
-    index, load = task
-    return _work_here(_WORKER["registrator"], load, index)
+def _work(task: tuple[int, Any, Any, float | None, BaseException | None]) -> tuple[int, Outcome]:
+    index, source, target, voxel, error = task
+    if error is not None:  # the pair could not be read: its error, in its place
+        return index, Outcome(None, float("nan"), float("nan"), False, None, 0.0, error)
+    return index, _one(_WORKER["registrator"], source, target, voxel)
+
+
+def _tasks(pairs: Sequence[Any], voxel: Callable[[Any, int], float | None]) -> Iterator[tuple]:
+    """One task per pair, read here: its arrays travel to a worker (never the whole sequence)."""
+    for i in range(len(pairs)):
+        try:
+            source, target, v = _Load(pairs, i, voxel)()
+        except Exception as exc:
+            yield i, None, None, None, exc
+        else:
+            yield i, np.asarray(source), np.asarray(target), v, None
 
 
 class _Load:
@@ -119,8 +132,8 @@ def register_each(registrator: BaseRegistrator, pairs: Sequence[Any], *, n_jobs:
                   voxel: Callable[[Any, int], float | None] = no_voxel) -> Iterator[tuple[int, Outcome]]:
     """Register every pair of ``pairs`` (a sequence, indexed lazily), yielding ``(index, Outcome)`` as each
     finishes (input order with one process). ``voxel(pair, index)`` gives a pair's own voxel size (None: the
-    Registrator's), applied with :func:`using_voxel_size`. With ``n_jobs > 1`` the pairs are loaded and
-    registered in ``n_jobs`` worker processes (``pairs`` and ``voxel`` must pickle).
+    Registrator's), applied with :func:`using_voxel_size`. With ``n_jobs > 1`` the pairs are read here, one
+    at a time, and registered in ``n_jobs`` worker processes.
 
     Raises:
         ValueError: ``n_jobs`` > 1 with a Generator ``random_state`` somewhere in the Registrator.
@@ -136,7 +149,7 @@ def register_each(registrator: BaseRegistrator, pairs: Sequence[Any], *, n_jobs:
     payload = pickle.dumps(registrator)
     with ProcessPoolExecutor(jobs, mp_context=_context(), initializer=_init_worker,
                              initargs=(payload,)) as pool:
-        yield from pool.map(_work, ((i, _Load(pairs, i, voxel)) for i in range(len(pairs))), chunksize=1)
+        yield from pool.map(_work, _tasks(pairs, voxel), chunksize=1)
 
 
 def _context():
