@@ -85,36 +85,32 @@ def _init_worker(payload: bytes) -> None:
     _WORKER["registrator"] = registrator
 
 
-def _work(task: tuple[int, Any, Any, float | None, BaseException | None]) -> tuple[int, Outcome]:
+def _run(registrator: BaseRegistrator, task: tuple) -> tuple[int, Outcome]:
+    """Register the pair of one task of :func:`_tasks` (or pass on the error that reading it raised)."""
     index, source, target, voxel, error = task
     if error is not None:  # the pair could not be read: its error, in its place
         return index, Outcome(None, float("nan"), float("nan"), False, None, 0.0, error)
-    return index, _one(_WORKER["registrator"], source, target, voxel)
+    return index, _one(registrator, source, target, voxel)
+
+
+def _work(task: tuple) -> tuple[int, Outcome]:
+    return _run(_WORKER["registrator"], task)
 
 
 def _tasks(pairs: Sequence[Any], voxel: Callable[[Any, int], float | None]) -> Iterator[tuple]:
-    """One task per pair, read here: its arrays travel to a worker (never the whole sequence)."""
+    """``(index, source, target, voxel, error)`` for each pair, read here one at a time (a worker gets one
+    pair's arrays, never the whole sequence); ``error`` is what reading the pair raised, else None."""
+    from .base import _pair_arrays
+
     for i in range(len(pairs)):
         try:
-            source, target, v = _Load(pairs, i, voxel)()
+            pair = pairs[i]
+            source, target, _ = _pair_arrays(pair, i)
+            v = voxel(pair, i)
         except Exception as exc:
             yield i, None, None, None, exc
         else:
-            yield i, np.asarray(source), np.asarray(target), v, None
-
-
-class _Load:
-    """A picklable loader of pair ``i`` of ``pairs``: ``(source, target, voxel or None)``."""
-
-    def __init__(self, pairs: Sequence[Any], index: int, voxel: Callable[[Any, int], float | None]) -> None:
-        self.pairs, self.index, self.voxel = pairs, index, voxel
-
-    def __call__(self) -> tuple[Any, Any, float | None]:
-        from .base import _pair_arrays
-
-        pair = self.pairs[self.index]
-        source, target, _ = _pair_arrays(pair, self.index)
-        return source, target, self.voxel(pair, self.index)
+            yield i, source, target, v, None
 
 
 def no_voxel(pair: Any, index: int) -> None:
@@ -140,8 +136,8 @@ def register_each(registrator: BaseRegistrator, pairs: Sequence[Any], *, n_jobs:
     """
     jobs = min(n_jobs, len(pairs))
     if jobs <= 1:
-        for i in range(len(pairs)):
-            yield _work_here(registrator, _Load(pairs, i, voxel), i)
+        for task in _tasks(pairs, voxel):
+            yield _run(registrator, task)
         return
     _check_seeds(registrator)
     from concurrent.futures import ProcessPoolExecutor
@@ -165,14 +161,6 @@ def _context():
         preload += ["torch", "pcreg.nn", "pcreg.models"]
     ctx.set_forkserver_preload(preload)  # takes effect when the server first starts
     return ctx
-
-
-def _work_here(registrator: BaseRegistrator, load: _Load, index: int) -> tuple[int, Outcome]:
-    try:
-        source, target, voxel = load()
-    except Exception as exc:  # an unreadable pair: that pair's error
-        return index, Outcome(None, float("nan"), float("nan"), False, None, 0.0, exc)
-    return index, _one(registrator, source, target, voxel)
 
 
 def registered(outcomes: Iterable[tuple[int, Outcome]]) -> Iterator[tuple[int, Outcome]]:
