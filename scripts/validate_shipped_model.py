@@ -93,22 +93,15 @@ def _models(weights: list[str], checkpoints: list[Path]):
     """Yield ``(label, registrator)`` for each ``weights`` (a shipped name or a saved folder; none and no
     checkpoints: the recommended weights) and each training checkpoint (loaded into the network of the first
     weights, which must be the same network)."""
-    from pcreg.registration import MTPCRRegistrator, load
+    from bench_accuracy import load_mtpcr, recommended_weights
+
     from pcreg.training import load_checkpoint
 
-    def open_weights(entry):
-        from pcreg.registration.learned import PRETRAINED
-
-        if entry is None:
-            return MTPCRRegistrator.from_pretrained(verbose=0)
-        return MTPCRRegistrator.from_pretrained(entry, verbose=0) if entry in PRETRAINED else load(entry)
-
-    entries = weights or [None]
-    for entry in entries if weights or not checkpoints else []:
-        reg = open_weights(entry)
-        yield (entry or f"{reg.weights} (recommended)"), reg
+    names = weights or [recommended_weights()]
+    for name in names if weights or not checkpoints else []:
+        yield (name if weights else f"{name} (recommended)"), load_mtpcr(name)
     for ckpt in checkpoints:
-        reg = open_weights(entries[0])
+        reg = load_mtpcr(names[0])
         data = load_checkpoint(ckpt)
         reg.model_.load_state_dict(data["model"])
         st = data["state"]
