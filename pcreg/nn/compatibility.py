@@ -80,8 +80,12 @@ class CompatibilityGraphFilter(nn.Module):
 
     - Geometry input ``g_i = [p_i, x_i]`` (6 values). ``centering="row"`` subtracts from each row the mean of its
       own 6 numbers, exactly what CAST does (a quirk: it is not a centroid, so the input is not translation
-      invariant); ``"centroid"`` subtracts each cloud's centroid from its points instead (translation invariant).
-    - ``Linear(feature_dim + 6 -> hidden_dim)`` of ``[features, g]``.
+      invariant); ``"centroid"`` subtracts each cloud's centroid from its points instead (translation invariant);
+      ``"none"`` leaves the coordinates out of the input, so that geometry enters only through ``beta``: the logits
+      are then invariant to any rigid motion of either cloud (for correspondences from rotation-invariant
+      descriptors, e.g. FPFH matches at any rotation).
+    - ``Linear(feature_dim + 6 -> hidden_dim)`` of ``[features, g]`` (``Linear(feature_dim -> hidden_dim)`` with
+      ``"none"``).
     - ``num_layers`` times: ``Unary(hidden -> hidden)`` (GroupNorm over all K rows, LeakyReLU(0.1)), then a
       single-head attention layer whose scaled logits ``q_i . k_j / sqrt(hidden)`` are **multiplied** by
       :func:`length_compatibility` ``beta_ij`` (an incompatible pair gets logit 0, it is not masked), with output
@@ -107,7 +111,7 @@ class CompatibilityGraphFilter(nn.Module):
         num_layers: Unary + attention layers (CAST: 3).
         sigma: ``beta``'s length scale in metres (:data:`FILTER_SIGMA_3DMATCH` = 0.1,
             :data:`FILTER_SIGMA_KITTI` = 1.0).
-        centering: ``"row"`` (CAST) or ``"centroid"``.
+        centering: ``"row"`` (CAST), ``"centroid"`` or ``"none"``.
         group_norm: Groups of the unary blocks' GroupNorm (dividing ``hidden_dim``; CAST: 32).
         unary_bias: Give the unary blocks' Linear a bias (CAST: True). Default False.
         detach_points: Use the points without their gradient (CAST's model: True). Default False.
@@ -134,7 +138,7 @@ class CompatibilityGraphFilter(nn.Module):
         self.hidden_dim = check_scalar(hidden_dim, "hidden_dim", kind=int, min=1)
         self.num_layers = check_scalar(num_layers, "num_layers", kind=int, min=0)
         self.sigma = check_scalar(sigma, "sigma", min=0.0, include_min=False)
-        self.centering = check_option(centering, "centering", ("row", "centroid"))
+        self.centering = check_option(centering, "centering", ("row", "centroid", "none"))
         self.unary_bias = check_bool(unary_bias, "unary_bias")
         self.detach_points = check_bool(detach_points, "detach_points")
         self.sigma_as_parameter = check_bool(sigma_as_parameter, "sigma_as_parameter")
@@ -142,7 +146,7 @@ class CompatibilityGraphFilter(nn.Module):
         if hidden_dim % g:
             raise ValueError(f"group_norm ({g}) must divide hidden_dim ({hidden_dim})")
         h = self.hidden_dim
-        self.input = nn.Linear(self.feature_dim + 6, h)
+        self.input = nn.Linear(self.feature_dim + (0 if self.centering == "none" else 6), h)
         self.unaries = nn.ModuleList([_unary_block(h, h, g, bias=self.unary_bias) for _ in range(self.num_layers)])
         self.attentions = nn.ModuleList([MultiHeadAttention(h, 1) for _ in range(self.num_layers)])
         self.norms = nn.ModuleList([nn.LayerNorm(h) for _ in range(self.num_layers)])
@@ -168,13 +172,16 @@ class CompatibilityGraphFilter(nn.Module):
         _check_points(source_points, "source_points", k)
         if self.detach_points:
             target_points, source_points = target_points.detach(), source_points.detach()
-        if self.centering == "row":
-            geo = torch.cat([target_points, source_points], dim=1)
-            geo = geo - geo.mean(dim=1, keepdim=True)
+        if self.centering == "none":
+            x = self.input(features)
         else:
-            geo = torch.cat([target_points - target_points.mean(dim=0, keepdim=True),
-                             source_points - source_points.mean(dim=0, keepdim=True)], dim=1)
-        x = self.input(torch.cat([features, geo.to(features.dtype)], dim=1))
+            if self.centering == "row":
+                geo = torch.cat([target_points, source_points], dim=1)
+                geo = geo - geo.mean(dim=1, keepdim=True)
+            else:
+                geo = torch.cat([target_points - target_points.mean(dim=0, keepdim=True),
+                                 source_points - source_points.mean(dim=0, keepdim=True)], dim=1)
+            x = self.input(torch.cat([features, geo.to(features.dtype)], dim=1))
         if self.sigma_as_parameter:
             with torch.no_grad():
                 diff = torch.cdist(target_points, target_points) - torch.cdist(source_points, source_points)

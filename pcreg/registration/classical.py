@@ -10,8 +10,10 @@ documented multipliers; ``voxel_size="auto"`` estimates it for each pair (:func:
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
+import os
 import time
 import warnings
 from typing import Any
@@ -173,6 +175,11 @@ class FPFHRansacRegistrator(BaseRegistrator):
     3. **features**: FPFH (:func:`pcreg.features.compute_fpfh`, equal to Open3D's) within ``feature_radius``;
     4. **matching**: nearest neighbours in feature space, mutual ones only with ``mutual``
        (:func:`pcreg.features.mutual_matches`; fewer than 9 mutual matches fall back to one-way ones);
+       with ``match_filter``, instead, the nearest neighbours in both directions, the 1000 best by ratio test
+       (:func:`pcreg.models.match_filter.match_candidates`), scored by a learned inlier filter
+       (:class:`pcreg.models.match_filter.MatchFilter`, CAST's compatibility-graph filter on rigid-invariant
+       inputs; ``"fpfh-filter"`` is the shipped one), of which those with probability >= 0.5 (at least the
+       best 20) go to RANSAC;
     5. **ransac**: pcreg's numba RANSAC (:func:`pcreg.solvers.ransac`) on the matches, with the
        edge-length and distance checkers, inliers within ``distance_threshold``, adaptive early stop at
        ``confidence``, and a Kabsch refit on the inliers;
@@ -203,8 +210,8 @@ class FPFHRansacRegistrator(BaseRegistrator):
     ICP pairs after refinement, else the RANSAC inlier matches (Open3D: its final nearest-neighbour pairs).
     ``info`` holds ``timings`` (seconds per stage: downsample, normals, features, matching, ransac, icp;
     0 for a stage not run), ``voxel_size``, ``engine``, ``num_source_points`` / ``num_target_points``
-    (after downsampling), ``num_matches`` and ``mutual_applied`` (pcreg), ``ransac_iterations``,
-    ``ransac_inliers``, ``ransac_transformation`` (before ICP), ``icp_iterations``, ``icp_converged`` and
+    (after downsampling), ``num_matches`` and ``mutual_applied`` (pcreg; with ``match_filter`` also
+    ``num_candidates``), ``ransac_iterations``, ``ransac_inliers``, ``ransac_transformation`` (before ICP), ``icp_iterations``, ``icp_converged`` and
     ``icp_message`` (an ICP that stops on its iteration cap is not a failure of the registration).
 
     When RANSAC finds no hypothesis with 3 inliers (or there are fewer than 3 matches), the result has
@@ -263,6 +270,7 @@ class FPFHRansacRegistrator(BaseRegistrator):
         feature_radius: float | None = None,
         feature_max_nn: int = 100,
         mutual: bool = True,
+        match_filter: str | None = None,
         distance_threshold: float | None = None,
         max_iterations: int = 100_000,
         confidence: float = 0.999,
@@ -280,6 +288,7 @@ class FPFHRansacRegistrator(BaseRegistrator):
         self.feature_radius = feature_radius
         self.feature_max_nn = feature_max_nn
         self.mutual = mutual
+        self.match_filter = match_filter
         self.distance_threshold = distance_threshold
         self.max_iterations = max_iterations
         self.confidence = confidence
@@ -301,6 +310,12 @@ class FPFHRansacRegistrator(BaseRegistrator):
         check_scalar(self.normal_max_nn, "normal_max_nn", kind=int, min=3)
         check_scalar(self.feature_max_nn, "feature_max_nn", kind=int, min=1)
         check_bool(self.mutual, "mutual")
+        if self.match_filter is not None:
+            if not isinstance(self.match_filter, (str, os.PathLike)):
+                raise TypeError(f"match_filter must be None, a shipped filter name or a folder, got "
+                                f"{type(self.match_filter).__name__}")
+            if self.engine != "pcreg":
+                raise ValueError("match_filter runs with pcreg's RANSAC: pass engine='pcreg' or match_filter=None")
         check_scalar(self.max_iterations, "max_iterations", kind=int, min=1)
         check_scalar(self.confidence, "confidence", min=0.0, max=1.0, include_min=False)
         check_scalar(self.edge_length_ratio, "edge_length_ratio", min=0.0, max=1.0, include_min=False,
@@ -377,7 +392,12 @@ class FPFHRansacRegistrator(BaseRegistrator):
 
         threshold = self._scale("distance_threshold", voxel)
         t0 = time.perf_counter()
-        matches, mutual_applied = _match(fs, ft, bool(self.mutual), _MIN_MUTUAL)
+        if self.match_filter is None:
+            matches, mutual_applied = _match(fs, ft, bool(self.mutual), _MIN_MUTUAL)
+        else:
+            matches, num_candidates = _filtered_matches(self.match_filter, src, tgt, fs, ft, voxel)
+            mutual_applied = False
+            info["num_candidates"] = num_candidates
         timings["matching"] = time.perf_counter() - t0
         info.update(num_matches=len(matches), mutual_applied=mutual_applied)
         if len(matches) < 3:
@@ -459,6 +479,28 @@ class FPFHRansacRegistrator(BaseRegistrator):
         timings["icp"] = time.perf_counter() - t1
         pairs = np.asarray(out.correspondence_set, dtype=np.int64).reshape(-1, 2)
         return np.array(out.transformation, dtype=np.float64), float(out.fitness), _o3d_rmse(out), pairs, True
+
+
+_FILTER_MIN_KEEP = 20  # RANSAC gets at least the filter's best 20 matches
+
+
+@functools.lru_cache(maxsize=4)
+def _load_match_filter(name: str):
+    from ..models.match_filter import MatchFilter
+
+    return MatchFilter.load(name)
+
+
+def _filtered_matches(match_filter, src, tgt, fs, ft, voxel) -> tuple[np.ndarray, int]:
+    """(K, 2) matches the learned filter keeps (probability >= 0.5, at least the best 20), and the candidates."""
+    from ..models.match_filter import match_candidates
+
+    model = _load_match_filter(os.fspath(match_filter))
+    cand = match_candidates(src, tgt, fs, ft, voxel, sigma=model.sigma)
+    prob = model.probabilities(cand, src, tgt, voxel)
+    count = max(_FILTER_MIN_KEEP, int((prob >= 0.5).sum()))
+    keep = np.sort(np.argsort(-prob, kind="stable")[:count])
+    return cand.pairs[keep], len(cand.pairs)
 
 
 def _o3d_rmse(result: Any) -> float:

@@ -64,7 +64,7 @@ def test_shapes_and_empty():
     assert default(torch.randn(5, 64), torch.rand(5, 3), torch.rand(5, 3)).shape == (5,)
 
 
-@pytest.mark.parametrize("centering", ["row", "centroid"])
+@pytest.mark.parametrize("centering", ["row", "centroid", "none"])
 def test_permutation_equivariance(centering):
     filt = _filt(centering=centering)
     f, p, x = _corr()
@@ -83,6 +83,18 @@ def test_centering_modes():
     # constant cancels, an anisotropic shift does not (CAST's quirk)
     torch.testing.assert_close(row(f, p + 3.0, x + 3.0), row(f, p, x))
     assert not torch.allclose(row(f, p + shift, x), row(f, p, x))
+
+
+def test_centering_none_is_rigid_invariant():
+    from pcreg.geometry import random_transform
+
+    f, p, x = _corr()
+    filt = _filt(centering="none")
+    assert filt.input.in_features == f.shape[1]  # no coordinates in the input
+    ta, tb = (torch.as_tensor(random_transform(rng=s), dtype=D64) for s in (1, 2))
+    moved_p = p @ ta[:3, :3].T + ta[:3, 3]
+    moved_x = x @ tb[:3, :3].T + tb[:3, 3]
+    torch.testing.assert_close(filt(f, moved_p, moved_x), filt(f, p, x))
 
 
 def test_compatibility_guides_the_attention():

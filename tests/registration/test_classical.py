@@ -311,6 +311,8 @@ def test_register_bad_inputs(lidar_pair, source, init, exc, match):
         ({"random_state": -1}, ValueError, "random_state must be a non-negative integer"),
         ({"random_state": "seed"}, TypeError, "random_state must be None"),
         ({"verbose": -1}, ValueError, "verbose must be >= 0"),
+        ({"match_filter": 3}, TypeError, "match_filter must be None, a shipped filter name or a folder"),
+        ({"match_filter": "fpfh-filter", "engine": "open3d"}, ValueError, "match_filter runs with pcreg's RANSAC"),
     ],
 )
 def test_bad_parameters(lidar_pair, params, exc, match):
@@ -319,6 +321,25 @@ def test_bad_parameters(lidar_pair, params, exc, match):
     with pytest.raises(exc, match=match):
         reg.fit()
     with pytest.raises(exc, match=match):
+        reg.register(lidar_pair.source, lidar_pair.target)
+
+
+def test_match_filter_option_registers_a_large_motion(moved_pair, results):
+    source, target, gt = moved_pair
+    reg = FPFHRansacRegistrator(VOXEL, match_filter="fpfh-filter", random_state=0)
+    res = reg.register(source, target)
+    rre, rte = _errors(res.transformation, gt)
+    assert res.converged and rre < 2.0 and rte < 0.5
+    info = res.info
+    assert info["num_candidates"] <= 1000 and 20 <= info["num_matches"] <= info["num_candidates"]
+    assert not info["mutual_applied"]
+    again = FPFHRansacRegistrator(VOXEL, match_filter="fpfh-filter", random_state=0).register(source, target)
+    assert np.array_equal(again.transformation, res.transformation)
+
+
+def test_match_filter_folder_missing_is_named(tmp_path, lidar_pair):
+    reg = FPFHRansacRegistrator(VOXEL, match_filter=str(tmp_path / "nowhere"))
+    with pytest.raises(FileNotFoundError, match="neither a shipped name"):
         reg.register(lidar_pair.source, lidar_pair.target)
 
 
