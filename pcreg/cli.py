@@ -36,6 +36,12 @@ def _fpfh_ransac(voxel_size: float | None, seed: int, weights: str | None = None
     return FPFHRansacRegistrator(voxel_size=voxel_size, random_state=seed)
 
 
+def _fpfh_filter_ransac(voxel_size: float | None, seed: int, weights: str | None = None):
+    from .registration.classical import FPFHRansacRegistrator
+
+    return FPFHRansacRegistrator(voxel_size=voxel_size, match_filter="fpfh-filter", random_state=seed)
+
+
 def _fpfh_ransac_open3d(voxel_size: float | None, seed: int, weights: str | None = None):
     from .registration.classical import FPFHRansacRegistrator
 
@@ -119,6 +125,8 @@ class Method(NamedTuple):
 METHODS: dict[str, Method] = {
     "fpfh-ransac": Method(_fpfh_ransac, "global: FPFH features, pcreg's RANSAC, point-to-plane ICP refinement",
                           False),
+    "fpfh-filter-ransac": Method(_fpfh_filter_ransac, "the same, RANSAC on the FPFH matches the shipped learned "
+                                 "filter keeps (match_filter='fpfh-filter')", False),
     "fpfh-ransac-open3d": Method(_fpfh_ransac_open3d, "the same pipeline with Open3D's RANSAC and ICP", False),
     "icp": Method(_icp, "local: point-to-plane ICP from --init (identity by default)", False),
     "mtpcr": Method(_mtpcr, "learned: MT-PCR with the recommended shipped weights, or --weights NAME|FOLDER", True),
