@@ -108,6 +108,18 @@ def test_resume_across_inference_only_fields(one_step_run, toy_pairs, tmp_path):
     assert len(history) == 1 and trainer.state.global_step == 1
 
 
+def test_the_optimizer_is_fused_also_after_resuming_an_unfused_checkpoint(one_step_run, toy_pairs, tmp_path):
+    ckpt = load_checkpoint(one_step_run / CHECKPOINT_NAME)
+    assert all(g["fused"] for g in ckpt["optimizer"]["param_groups"])
+    for g in ckpt["optimizer"]["param_groups"]:  # as the loop's unfused AdamW wrote them
+        g.update(fused=None, foreach=None)
+    (tmp_path / "old").mkdir()
+    save_checkpoint(ckpt, tmp_path / "old" / CHECKPOINT_NAME)
+    trainer = Trainer(toy_model(0), recipe(epochs=2, max_steps_per_epoch=1), checkpoint_dir=tmp_path / "old", verbose=0)
+    trainer.fit(toy_pairs, resume=True)
+    assert trainer.state.global_step == 2 and all(g["fused"] for g in trainer.optimizer.param_groups)
+
+
 def test_resume_from_a_checkpoint_of_the_flat_format(one_step_run, toy_pairs, tmp_path):
     """A checkpoint of an earlier release (flat config, the Trainer's former arguments) still resumes."""
     ckpt = load_checkpoint(one_step_run / CHECKPOINT_NAME)
