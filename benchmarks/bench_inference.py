@@ -41,7 +41,9 @@ a smoke run, no report; ``--bands 30-90``: that band only).
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
 import time
 import warnings
@@ -59,6 +61,11 @@ from bench_accuracy import (BANDS, RRE_MAX, RTE_MAX_VOXELS, _configure, is_regis
 from bench_classical import _quiet_open3d  # noqa: E402
 
 PROFILE_POINTS = 20_000  # points per cloud of the profile: random subsets of the bundled LiDAR pair
+PROFILE_WEIGHTS = "cpu-small"
+"""Default ``--weights`` of ``--profile``: weights that the baseline revision ships too (the recommended ones
+have the same network)."""
+PROFILE_BASELINE = "1336000"
+"""Default ``--baseline`` of ``--profile``: the code before the inference work (as ``bench_training``'s)."""
 PROFILE_STAGES = ("preprocess", "backbone", "keypoint detection", "coarse blocks", "spot selection",
                   "keypoint matching", "pose hypotheses", "fine matching", "fitness")
 ICP_VOXEL = 0.1  # replaced per pair by the classical voxel, as in bench_accuracy
@@ -175,10 +182,11 @@ class _StageClock:
     def __init__(self, reg) -> None:
         import pcreg.metrics as metrics_mod
         import pcreg.nn.coarse as coarse_mod
+        import pcreg.registration.classical as classical_mod
 
         model = reg.model_
         self.totals: dict[str, float] = {}
-        self._patches = [
+        patches = [
             (model, "preprocess", "preprocess"), (model.backbone, "forward", "backbone"),
             (model.detector, "forward", "keypoint detection"), (model.coarse, "forward", "coarse blocks"),
             (coarse_mod, "spot_neighborhoods", "spot selection"),
@@ -188,7 +196,10 @@ class _StageClock:
             (model, "_verified_hypothesis", "pose hypotheses"), (model, "_fine_neighbors", "fine matching"),
             (model.fine_matching, "forward", "fine matching"),
             (metrics_mod, "evaluate_registration", "fitness"),
+            (classical_mod, "_evaluate", "fitness"),  # where the fitness was measured before pcreg.metrics had it
         ]
+        # a baseline revision (--baseline) may lack some of these callables: its stage then counts as "other"
+        self._patches = [(owner, name, stage) for owner, name, stage in patches if hasattr(owner, name)]
         self._saved: list = []
 
     def __enter__(self) -> "_StageClock":
@@ -229,9 +240,6 @@ def _profile_pair():
 
 def _first_call_process(weights: str) -> dict:
     """In a fresh process: the first and a warm ``register`` (seconds) and the peak resident memory (MB)."""
-    import json
-    import subprocess
-
     code = f"""
 import json, time, warnings
 import numpy as np
@@ -251,13 +259,17 @@ t0 = time.perf_counter(); reg.register(source, target); first = time.perf_counte
 t0 = time.perf_counter(); reg.register(source, target); warm = time.perf_counter() - t0
 print(json.dumps(dict(first=first, warm=warm, peak_mb=status("VmHWM"), before_mb=base)))
 """
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    # run where ``import pcreg`` finds the same code as this process (the working tree or a baseline's)
+    import pcreg
+
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(pcreg.__file__).resolve().parents[1])
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def profile(weights: str, repeats: int) -> str:
-    """The per-stage profile of MT-PCR's ``register`` (median over ``repeats`` warm calls, one thread), and a
-    fresh process's first call, warm call and peak memory, as Markdown."""
+def stage_times(weights: str, repeats: int) -> dict:
+    """Median seconds per stage of ``repeats`` warm ``register`` calls (one thread), with "other" and "total",
+    and the fresh process's first call, warm call and memory (:func:`_first_call_process`) under "fresh"."""
     from pcreg.registration import MTPCRRegistrator
 
     source, target = _profile_pair()
@@ -274,17 +286,56 @@ def profile(weights: str, repeats: int) -> str:
             runs.append({**clock.totals, "total": total})
     median = {k: float(np.median([r.get(k, 0.0) for r in runs])) for k in (*PROFILE_STAGES, "total")}
     median["other"] = median["total"] - sum(median[k] for k in PROFILE_STAGES)
-    rows = [[k, f"{1e3 * median[k]:.0f}", f"{100 * median[k] / median['total']:.0f} %"]
-            for k in (*PROFILE_STAGES, "other", "total")]
-    fresh = _first_call_process(weights)
-    return (f"`MTPCRRegistrator.from_pretrained(\"{weights}\", voxel_size=0.3).register` on two "
+    return {**median, "fresh": _first_call_process(weights)}
+
+
+def _baseline_stage_times(revision: str, weights: str, repeats: int) -> dict:
+    """:func:`stage_times` of the package at ``revision`` (``git archive`` into a temporary folder), run by this
+    script in a subprocess whose ``import pcreg`` finds that code; a first run fills its numba cache."""
+    import tempfile
+
+    from bench_training import extract_baseline
+
+    with tempfile.TemporaryDirectory() as tmp:
+        code = extract_baseline(revision, Path(tmp) / "code")
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(code), os.environ.get("PYTHONPATH", "")])}
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--profile-worker", "--weights", weights,
+               "--repeats", str(repeats)]
+        subprocess.run(cmd[:-2] + ["--repeats", "1"], cwd=code, env=env, check=True, capture_output=True)
+        out = subprocess.run(cmd, cwd=code, env=env, check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def profile(weights: str, repeats: int, baseline: str | None) -> str:
+    """The per-stage profile of MT-PCR's ``register`` (median over ``repeats`` warm calls, one thread) of the
+    working tree and, with ``baseline``, of that revision's code side by side, with a fresh process's first
+    call, warm call and peak memory, as Markdown."""
+    after = stage_times(weights, repeats)
+    before = _baseline_stage_times(baseline, weights, repeats) if baseline else None
+    stages = (*PROFILE_STAGES, "other", "total")
+    if before is None:
+        header = ["stage", "time (ms)", "share"]
+        rows = [[k, f"{1e3 * after[k]:.0f}", f"{100 * after[k] / after['total']:.0f} %"] for k in stages]
+    else:
+        header = ["stage", f"before: {baseline} (ms)", "after: working tree (ms)", "after share"]
+        rows = [[k, f"{1e3 * before[k]:.0f}", f"{1e3 * after[k]:.0f}", f"{100 * after[k] / after['total']:.0f} %"]
+                for k in stages]
+    fresh = after["fresh"]
+    text = (f"`MTPCRRegistrator.from_pretrained(\"{weights}\", voxel_size=0.3).register` on two "
             f"{PROFILE_POINTS:,}-point clouds (random subsets of the bundled LiDAR pair), one torch and numba "
-            f"thread, median of {repeats} warm calls:\n\n"
-            + markdown_table(["stage", "time (ms)", "share"], rows)
+            f"thread, median of {repeats} warm calls"
+            + (f"; *before* is the code of revision {baseline}, run by this script in a process of its own "
+               "(a stage whose function did not exist there counts in \"other\")" if before else "")
+            + ":\n\n" + markdown_table(header, rows)
             + f"\n\nIn a fresh process (one thread): first call {fresh['first']:.2f} s, warm call "
             f"{fresh['warm']:.2f} s (the first call loads the numba kernels from their disk cache); peak resident "
             f"memory during the two calls {fresh['peak_mb']:.0f} MB, of which {fresh['before_mb']:.0f} MB before "
-            f"them (interpreter, torch, the weights).\n")
+            f"them (interpreter, torch, the weights).")
+    if before is not None:
+        b = before["fresh"]
+        text += (f" Before: first call {b['first']:.2f} s, warm call {b['warm']:.2f} s, peak {b['peak_mb']:.0f} MB "
+                 f"({b['before_mb']:.0f} MB before the calls).")
+    return text + "\n"
 
 
 def main(argv=None) -> int:
@@ -301,6 +352,11 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", action="store_true",
                     help="instead: the per-stage profile of one register call, first call and peak memory "
                          "(writes docs/benchmarks/inference-profile.md unless --quick)")
+    ap.add_argument("--baseline", default=None,
+                    help=f"with --profile: also profile the code of this revision side by side ({PROFILE_BASELINE}: "
+                         "the code before the inference work measured in the report; 'none': no baseline)")
+    ap.add_argument("--profile-worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--repeats", type=int, default=7, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.per_group < 1 or args.threads < 1:
         ap.error("--per-group and --threads must be >= 1")
@@ -309,9 +365,16 @@ def main(argv=None) -> int:
     given = argv if argv is not None else sys.argv[1:]
     command = "python benchmarks/bench_inference.py" + (" " + " ".join(given) if given else "")
     weights = args.weights or recommended_weights()
+    if args.profile_worker:  # one code tree's stage times, as JSON on the last line (for --baseline)
+        set_threads(1)
+        print(json.dumps(stage_times(weights, args.repeats)))
+        return 0
     if args.profile:
         set_threads(1)
-        body = profile(weights, repeats=3 if args.quick else 7)
+        weights = args.weights or PROFILE_WEIGHTS
+        baseline = args.baseline or (None if args.quick else PROFILE_BASELINE)
+        body = profile(weights, repeats=3 if args.quick else 7,
+                       baseline=None if baseline in (None, "none") else baseline)
         print(body)
         if not args.quick:
             write_report("inference-profile", "MT-PCR inference, stage by stage", command, body)
