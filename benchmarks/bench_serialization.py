@@ -201,7 +201,7 @@ def main() -> None:
         ["Hilbert decode (`decode(codes, 'hilbert')`)", ms(t["h_dec"]),
          f"{t['torch_h_dec'] / t['h_dec']:.0f}x", f"{t['h_dec'] / floor_dec:.1f}x"],
         ["quantize (grid_size=None, depth 16: fit the extent)", ms(t["quantize"]), "", ""],
-        ["stable argsort of the codes (packed np.sort + tie fix-up)", ms(t["argsort"]), f"vs np.argsort(kind='stable'): {t['np_argsort'] / t['argsort']:.1f}x", ""],
+        ["stable argsort of the codes (MSD radix)", ms(t["argsort"]), f"vs np.argsort(kind='stable'): {t['np_argsort'] / t['argsort']:.1f}x", ""],
         ["stable argsort, LSD radix fallback (used when > 12 low bits do not fit)", ms(t["radix"]), f"vs np.argsort(kind='stable'): {t['np_argsort'] / t['radix']:.1f}x", ""],
         ["serialize, 1 order 'z' (quantize+encode+argsort+inverse)", ms(t["ser_z"]), "", ""],
         ["serialize, 1 order 'hilbert'", ms(t["ser_h"]), "", ""],

@@ -369,8 +369,11 @@ def quantize_kernel(points, batch, origin, grid_size, out):
 def quantize_morton_kernel(points, origin, grid_size, ia, ib, ic, out):
     """morton(quantize(points)) for one cloud, without the (N, 3) grid in memory.
 
-    Per chunk of :data:`_CHUNK` points the cells go to a small buffer with the expression and the loop
-    shape of :func:`quantize_kernel` (so the cells are the same, bit for bit), then are encoded from it.
+    Per chunk of :data:`_CHUNK` points the cells go to a small buffer with the quotient of
+    :func:`quantize_kernel` (so the cells are the same, bit for bit), then are encoded from it. The caller
+    guarantees ``origin`` is the cloud's minimum and every cell is below ``2**21``: the quotients are then in
+    ``[0, 2**21)``, where truncation to int32 is the floor and vectorises (a float64 -> int64 conversion does
+    not, without AVX-512).
     """
     n = points.shape[0]
     p = points.ravel()
@@ -380,11 +383,11 @@ def quantize_morton_kernel(points, origin, grid_size, ia, ib, ic, out):
     nchunks = (n + _CHUNK - 1) // _CHUNK
     for c in prange(nchunks):
         s, e = c * _CHUNK, min(n, (c + 1) * _CHUNK)
-        cells = np.empty(3 * _CHUNK, dtype=np.int64)
+        cells = np.empty(3 * _CHUNK, dtype=np.int32)
         for k in range(3 * (e - s)):
-            cells[k] = np.int64(np.floor((p[3 * s + k] - tile[k]) / grid_size))
+            cells[k] = np.int32((p[3 * s + k] - tile[k]) / grid_size)
         for i in range(e - s):
-            x, y, z = cells[3 * i + ia], cells[3 * i + ib], cells[3 * i + ic]
+            x, y, z = np.int64(cells[3 * i + ia]), np.int64(cells[3 * i + ib]), np.int64(cells[3 * i + ic])
             out[s + i] = (_spread3(x) << 2) | (_spread3(y) << 1) | _spread3(z)
 
 
@@ -526,7 +529,8 @@ def msd_argsort_kernel(keys, bits, nb, order, a, b):
     its plain order is the stable order. Each bucket is then scattered by its next digit, sized to give
     about four buckets per key, and finished by an insertion sort over the whole bucket range (the digit
     buckets are already in order, so only keys sharing a digit move); buckets larger than 16 after a digit
-    recurse instead. ``a`` and ``b`` are scratch arrays of ``len(keys)``.
+    recurse instead. ``a`` and ``b`` are scratch arrays of ``len(keys)``; ``a`` may be ``order`` itself: a range
+    of ``order`` is written only once its keys are final, and no later pass reads that range of ``a``/``b``.
     """
     n = keys.shape[0]
     imask = (np.int64(1) << nb) - 1
@@ -601,21 +605,24 @@ def msd_argsort_kernel(keys, bits, nb, order, a, b):
             j = h[d]
             h[d] = j + 1
             dst[j] = v
-        if nrem > 0:
-            if mx <= _MSD_LEAF:
-                _insertion_sort(dst, s, e)
-            else:
-                cs = s
-                for q in range(nbk):
-                    ce = h[q]  # after the scatter h[q] is the end of bucket q
-                    if ce - cs > _MSD_LEAF:
-                        stack[top, 0], stack[top, 1], stack[top, 2], stack[top, 3] = cs, ce, 1 - inb, nrem
-                        top += 1
-                    elif ce - cs > 1:
+        if nrem > 0 and mx > _MSD_LEAF:
+            cs = s
+            for q in range(nbk):
+                ce = h[q]  # after the scatter h[q] is the end of bucket q
+                if ce - cs > _MSD_LEAF:  # recursed into: its range of order is written when it is final
+                    stack[top, 0], stack[top, 1], stack[top, 2], stack[top, 3] = cs, ce, 1 - inb, nrem
+                    top += 1
+                else:
+                    if ce - cs > 1:
                         _insertion_sort(dst, cs, ce)
-                    cs = ce
-        for x in range(s, e):
-            order[x] = dst[x] & imask
+                    for x in range(cs, ce):
+                        order[x] = dst[x] & imask
+                cs = ce
+        else:
+            if nrem > 0:
+                _insertion_sort(dst, s, e)
+            for x in range(s, e):
+                order[x] = dst[x] & imask
 
 
 _MAX_TIE_BITS = 12
@@ -626,32 +633,32 @@ def stable_argsort(
     budget: int = 63,
     out: np.ndarray | None = None,
     scratch: np.ndarray | None = None,
-    scratch2: np.ndarray | None = None,
+    bits: int | None = None,
 ) -> np.ndarray:
     """Stable argsort of non-negative int64 ``keys``.
 
     With the default ``budget`` (63 bits) and when ``bits(max key) - 8 + bits(N - 1) <= 63`` it runs
-    :func:`msd_argsort_kernel` (``scratch``, ``scratch2``: optional int64 arrays of ``len(keys)``, distinct
-    from ``keys`` and ``out``, to reuse memory between calls).
+    :func:`msd_argsort_kernel`, with ``out`` as one of its scratch arrays (``scratch``: an optional int64 array
+    of ``len(keys)``, distinct from ``keys`` and ``out``, as the other, to reuse memory between calls).
     Otherwise it packs ``(keys >> shift) << nb | index`` into ``budget`` bits (nb = bits of the largest
     index) and sorts those unique keys with ``np.sort`` (vectorised); the ``shift`` low bits that did not
     fit are then resolved inside each run of equal high bits. When more than 12 bits would not fit it uses
     the LSD radix sort instead. The result is unique (ties keep index order), so it does not depend on the
-    method.
+    method. ``bits``: a known bound on the keys' bit length (every key < ``2**bits``; a larger bound than needed
+    costs nothing but must hold), which saves the pass that finds the largest key.
     """
     n = keys.shape[0]
     if out is None:
         out = np.empty(n, dtype=np.int64)
     if n == 0:
         return out
-    bits = max(1, int(keys.max()).bit_length())
+    if bits is None:
+        bits = max(1, int(keys.max()).bit_length())
     nb = max(1, int(n - 1).bit_length())
     if budget >= 63 and bits - min(_MSD_TOP_BITS, bits) + nb <= 63:
         if scratch is None or scratch.shape[0] != n:
             scratch = np.empty(n, dtype=np.int64)
-        if scratch2 is None or scratch2.shape[0] != n:
-            scratch2 = np.empty(n, dtype=np.int64)
-        msd_argsort_kernel(keys, bits, nb, out, scratch, scratch2)
+        msd_argsort_kernel(keys, bits, nb, out, out, scratch)
         return out
     budget = min(budget, 63)  # the packed keys must stay non-negative int64
     shift = max(0, bits + nb - budget)

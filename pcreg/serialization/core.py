@@ -691,18 +691,21 @@ def serialize(
     codes = np.empty((k, n), dtype=np.int64)
     perm = np.empty((k, n), dtype=np.int64)
     inverse = np.empty((k, n), dtype=np.int64)
-    scratch = np.empty(n, dtype=np.int64)
     for i, name in enumerate(orders):
         curve, ia, ib, ic = _ORDER_SPEC[name]
+        bits = None
         if grid is None and curve == "morton" and b.shape[0] == 0:
-            # one pass from the points to the codes: the cells quantize would give, never stored
+            # one pass from the points to the codes: the cells quantize would give, never stored; every code
+            # is then below 2**(3 * depth), which spares the radix sort its search for the largest (where that
+            # bound keeps it on its fastest path: 3 * depth - 8 top bits + index bits <= 63)
             K.quantize_morton_kernel(fused[0], fused[1], grid_size, ia, ib, ic, codes[i])
+            bits = 3 * depth if 3 * depth - 8 + max(1, (n - 1).bit_length()) <= 63 else None
         else:
             if grid is None:
                 grid = np.empty((n, 3), dtype=np.int64)
                 K.quantize_kernel(fused[0], b, fused[1], grid_size, grid)
             _encode_np(grid, name, depth, b, out=codes[i])
-        # inverse[i] doubles as the sort's second scratch array before it is filled
-        K.stable_argsort(codes[i], out=perm[i], scratch=scratch, scratch2=inverse[i])
+        # perm[i] and inverse[i] double as the sort's scratch arrays before they are filled
+        K.stable_argsort(codes[i], out=perm[i], scratch=inverse[i], bits=bits)
         K.inverse_permutation_kernel(perm[i], inverse[i])
     return Serialization(kind.wrap(codes), kind.wrap(perm), kind.wrap(inverse), depth, orders, grid_size)

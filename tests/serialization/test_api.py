@@ -170,6 +170,18 @@ def test_serialize_permutation_properties(n, seed, order, grid_size):
     check_permutations(s, pts)
 
 
+@settings(deadline=None, max_examples=60)
+@given(st.integers(1, 500), st.integers(0, 2**32 - 1), st.integers(1, 21), st.floats(1e-3, 1e6))
+def test_serialize_z_equals_encode_of_quantize(n, seed, depth, scale):
+    # 'z' without a batch encodes straight from the points (never materialising the grid): its cells must be
+    # the grid's, bit for bit, up to depth 21 and for points on the extent's faces
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(size=(n, 3)) * scale
+    pts[rng.integers(0, n, size=max(1, n // 10))] = pts.max(axis=0)  # points at the top corner
+    s = serialize(pts, "z", depth=depth)
+    assert np.array_equal(s.codes[0], encode(quantize(pts, depth=depth).grid, "z", depth))
+
+
 def test_serialize_duplicates_are_stable():
     pts = np.zeros((10, 3))
     s = serialize(pts, ("z", "hilbert"), depth=3)

@@ -287,5 +287,8 @@ def test_msd_argsort_matches_stable_argsort(kind):
         keys = np.arange(n, dtype=np.int64)[::-1].copy()
     ref = np.argsort(keys, kind="stable")
     assert np.array_equal(stable_argsort(keys), ref)
-    scratch, scratch2, out = (np.empty(n, dtype=np.int64) for _ in range(3))
-    assert np.array_equal(stable_argsort(keys, out=out, scratch=scratch, scratch2=scratch2), ref)
+    scratch, out = (np.full(n, -7, dtype=np.int64) for _ in range(2))
+    assert np.array_equal(stable_argsort(keys, out=out, scratch=scratch), ref)
+    bits = max(1, int(keys.max()).bit_length())
+    for bound in (bits, bits + 3):  # a known bound on the bit length, exact or not
+        assert np.array_equal(stable_argsort(keys, bits=bound), ref)
