@@ -262,9 +262,15 @@ print(json.dumps(dict(first=first, warm=warm, peak_mb=status("VmHWM"), before_mb
     # run where ``import pcreg`` finds the same code as this process (the working tree or a baseline's)
     import pcreg
 
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         cwd=Path(pcreg.__file__).resolve().parents[1])
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    cwd = Path(pcreg.__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=cwd)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    # numba's first kernel load sets up its CPU target, whose registries import scipy.linalg (a BLAS check):
+    # that import alone, in a fresh process, after numpy and torch as above
+    scipy_code = ("import time, numpy, torch\nt0 = time.perf_counter()\nimport scipy.linalg\n"
+                  "print(time.perf_counter() - t0)")
+    out = subprocess.run([sys.executable, "-c", scipy_code], capture_output=True, text=True, check=True, cwd=cwd)
+    return {**result, "scipy_linalg": float(out.stdout.strip().splitlines()[-1])}
 
 
 def stage_times(weights: str, repeats: int) -> dict:
@@ -328,7 +334,9 @@ def profile(weights: str, repeats: int, baseline: str | None) -> str:
                "(a stage whose function did not exist there counts in \"other\")" if before else "")
             + ":\n\n" + markdown_table(header, rows)
             + f"\n\nIn a fresh process (one thread): first call {fresh['first']:.2f} s, warm call "
-            f"{fresh['warm']:.2f} s (the first call loads the numba kernels from their disk cache); peak resident "
+            f"{fresh['warm']:.2f} s (the first call loads the numba kernels from their disk cache; numba's one-time "
+            f"set-up imports scipy.linalg, which alone takes {fresh['scipy_linalg']:.2f} s in a fresh process); "
+            "peak resident "
             f"memory during the two calls {fresh['peak_mb']:.0f} MB, of which {fresh['before_mb']:.0f} MB before "
             f"them (interpreter, torch, the weights).")
     if before is not None:
