@@ -180,9 +180,13 @@ class MatchFilter(nn.Module):
         _atomic_write(folder / _CONFIG, lambda fh: fh.write(text.encode()), "folder")
         return folder
 
-    @classmethod
-    def load(cls, name_or_folder: str | Path) -> MatchFilter:
-        """A filter from a :data:`PRETRAINED_FILTERS` name or a folder written by :meth:`save`, in eval mode."""
+    @staticmethod
+    def weights_file(name_or_folder: str | Path) -> Path:
+        """The ``weights.pt`` of a :data:`PRETRAINED_FILTERS` name or of a folder written by :meth:`save`.
+
+        Raises:
+            FileNotFoundError: neither a shipped name nor a folder with ``config.json`` and ``weights.pt``.
+        """
         if isinstance(name_or_folder, str) and name_or_folder in PRETRAINED_FILTERS:
             folder = Path(__file__).resolve().parents[1] / "weights" / PRETRAINED_FILTERS[name_or_folder]
         else:
@@ -191,6 +195,12 @@ class MatchFilter(nn.Module):
             raise FileNotFoundError(
                 f"match filter {str(name_or_folder)!r} is neither a shipped name ({sorted(PRETRAINED_FILTERS)}) nor "
                 f"a folder with {_CONFIG} and {_WEIGHTS} (written by MatchFilter.save)")
+        return folder / _WEIGHTS
+
+    @classmethod
+    def load(cls, name_or_folder: str | Path) -> MatchFilter:
+        """A filter from a :data:`PRETRAINED_FILTERS` name or a folder written by :meth:`save`, in eval mode."""
+        folder = cls.weights_file(name_or_folder).parent
         meta = json.loads((folder / _CONFIG).read_text())
         model = cls(**meta["config"])
         model.load_state_dict(torch.load(folder / _WEIGHTS, map_location="cpu", weights_only=True))

@@ -485,17 +485,19 @@ _FILTER_MIN_KEEP = 20  # RANSAC gets at least the filter's best 20 matches
 
 
 @functools.lru_cache(maxsize=4)
-def _load_match_filter(name: str):
+def _load_match_filter(weights_file: str, stamp: int):
+    """The filter saved at ``weights_file``, loaded once per file version (``stamp``: its modification time)."""
     from ..models.match_filter import MatchFilter
 
-    return MatchFilter.load(name)
+    return MatchFilter.load(os.path.dirname(weights_file))
 
 
 def _filtered_matches(match_filter, src, tgt, fs, ft, voxel) -> tuple[np.ndarray, int]:
     """(K, 2) matches the learned filter keeps (probability >= 0.5, at least the best 20), and the candidates."""
-    from ..models.match_filter import match_candidates
+    from ..models.match_filter import MatchFilter, match_candidates
 
-    model = _load_match_filter(os.fspath(match_filter))
+    path = MatchFilter.weights_file(match_filter if isinstance(match_filter, str) else os.fspath(match_filter))
+    model = _load_match_filter(str(path), path.stat().st_mtime_ns)
     cand = match_candidates(src, tgt, fs, ft, voxel, sigma=model.sigma)
     prob = model.probabilities(cand, src, tgt, voxel)
     count = max(_FILTER_MIN_KEEP, int((prob >= 0.5).sum()))

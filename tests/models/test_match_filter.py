@@ -108,3 +108,22 @@ def test_the_shipped_filter_loads_with_its_training_record():
     assert not model.training and model.sigma == 1.5
     meta = json.loads((Path(pcreg.__file__).parent / "weights" / "fpfh-filter" / "config.json").read_text())
     assert meta["training"]["pairs"] > 0 and meta["training"]["scans"]
+
+
+def test_the_registrator_reloads_a_filter_saved_again(tmp_path):
+    import os
+    import time
+
+    from pcreg.registration.classical import _load_match_filter
+
+    folder = tmp_path / "f"
+    MatchFilter(hidden_dim=8, num_layers=1, group_norm=2, random_state=1).save(folder)
+    path = MatchFilter.weights_file(folder)
+    first = _load_match_filter(str(path), path.stat().st_mtime_ns)
+    assert _load_match_filter(str(path), path.stat().st_mtime_ns) is first  # loaded once per version
+    time.sleep(0.01)
+    MatchFilter(hidden_dim=8, num_layers=1, group_norm=2, random_state=2).save(folder)
+    os.utime(path, ns=(time.time_ns(), time.time_ns()))
+    second = _load_match_filter(str(path), path.stat().st_mtime_ns)
+    assert second is not first
+    assert not torch.equal(next(iter(first.state_dict().values())), next(iter(second.state_dict().values())))
