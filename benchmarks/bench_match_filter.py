@@ -206,7 +206,7 @@ def main(argv=None) -> None:
     model = fit_match_filter(samples, epochs=args.epochs, random_state=args.seed)
     training = {"scans": sorted(load_split("train")), "pairs": len(samples), "pairs_per_band": args.train_pairs,
                 "bands": list(BENCH_BANDS), "scan_seed": SEEDS["train"], "epochs": args.epochs, "seed": args.seed,
-                "command": "python benchmarks/bench_match_filter.py" + (f" --export {args.export}")}
+                "command": "python benchmarks/bench_match_filter.py" + _export_argument(args.export)}
     model.save(args.export, extra={"training": training})
     results = {}
     for split in ("validation", "test"):
@@ -217,8 +217,17 @@ def main(argv=None) -> None:
     _write_readme(Path(args.export), training, results)
     if not args.quick or args.out:
         path = write_report(args.out or "match-filter", "FPFH matches: learned compatibility filter against RANSAC",
-                            "python benchmarks/bench_match_filter.py --export pcreg/weights/fpfh-filter", body)
+                            training["command"], body)
         print(f"wrote {path}")
+
+
+def _export_argument(export: str) -> str:
+    """`` --export FOLDER`` as given relative to the repository (empty for the default folder)."""
+    path = Path(export).resolve()
+    if path == (OUT / "match-filter").resolve():
+        return ""
+    root = Path(__file__).resolve().parents[1]
+    return f" --export {path.relative_to(root) if path.is_relative_to(root) else path}"
 
 
 def _write_readme(folder: Path, training: dict, results) -> None:
