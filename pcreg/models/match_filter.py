@@ -77,8 +77,10 @@ def match_candidates(source: np.ndarray, target: np.ndarray, features_source: np
     """Candidate matches in both directions of feature space and their rigid-invariant inputs.
 
     Args:
-        source, target: the points the descriptors describe.
-        features_source, features_target: their descriptors (same width).
+        source: the source points the descriptors describe.
+        target: the target points.
+        features_source: the source descriptors.
+        features_target: the target descriptors (the same width).
         voxel_size: the clouds' spacing; lengths are compared in voxels.
         max_candidates: keep the best this many by the smaller of the two ratios (the filter is quadratic in K).
         sigma: length agreement of the compatible fraction, in voxels.
