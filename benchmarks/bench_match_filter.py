@@ -61,13 +61,11 @@ SEEDS = {"train": 1000, "validation": 300, "test": SCAN_SEED}
 
 def fpfh_of(points: np.ndarray, voxel: float):
     """Downsampled points, normals and FPFH exactly as ``FPFHRansacRegistrator``'s defaults compute them."""
-    from pcreg.features.fpfh import _fpfh, _radius_normals
-    from pcreg.ops import downsample
-    from pcreg.registration.classical import FPFH_RANSAC_DEFAULTS as D
+    from pcreg.registration.classical import FPFHRansacRegistrator
 
-    pts, _ = downsample(points, voxel)
-    normals = _radius_normals(pts, D["normal_radius"] * voxel, 30)
-    return pts, normals, _fpfh(pts, normals, D["feature_radius"] * voxel, 100)
+    timings = dict.fromkeys(("downsample", "normals", "features"), 0.0)
+    pts, _, normals, features = FPFHRansacRegistrator()._describe(points, voxel, "points", timings)
+    return pts, normals, features
 
 
 def prepare(pair, voxel):

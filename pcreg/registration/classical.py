@@ -331,35 +331,36 @@ class FPFHRansacRegistrator(BaseRegistrator):
 
     # -- registration ------------------------------------------------------------------------------------
 
-    def _register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None) -> RegistrationResult:
+    def _describe(self, cloud: np.ndarray, voxel: float, name: str, timings: dict[str, float]):
+        """``cloud`` (N, 3) downsampled at ``voxel``: its points (M, 3), their ids in ``cloud`` (M,), radius
+        normals (M, 3) and FPFH (M, 33), with this registrator's radii and neighbour limits; the seconds of
+        each stage are added to ``timings["downsample" | "normals" | "features"]``."""
         from ..features.fpfh import _fpfh, _radius_normals
         from ..ops import downsample
 
+        t0 = time.perf_counter()
+        points, ids = downsample(cloud, voxel)
+        t1 = time.perf_counter()
+        timings["downsample"] += t1 - t0
+        if len(points) < 3:
+            raise ValueError(
+                f"{name} has only {len(points)} point(s) after voxel downsampling at voxel_size={voxel:g}; "
+                "FPFH + RANSAC needs at least 3: lower voxel_size"
+            )
+        normals = _radius_normals(points, self._scale("normal_radius", voxel), self.normal_max_nn)
+        t2 = time.perf_counter()
+        timings["normals"] += t2 - t1
+        features = _fpfh(points, normals, self._scale("feature_radius", voxel), self.feature_max_nn)
+        timings["features"] += time.perf_counter() - t2
+        return points, ids, normals, features
+
+    def _register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None) -> RegistrationResult:
         timings = dict.fromkeys(_STAGES, 0.0)
         voxel = resolve_voxel_size(self.voxel_size, source, target)  # of the given clouds, before init
         if init is not None:
             source = source @ init[:3, :3].T + init[:3, 3]
-
-        t0 = time.perf_counter()
-        src, src_ids = downsample(source, voxel)
-        tgt, tgt_ids = downsample(target, voxel)
-        t1 = time.perf_counter()
-        timings["downsample"] = t1 - t0
-        for cloud, name in ((src, "source"), (tgt, "target")):
-            if len(cloud) < 3:
-                raise ValueError(
-                    f"{name} has only {len(cloud)} point(s) after voxel downsampling at voxel_size={voxel:g}; "
-                    "FPFH + RANSAC needs at least 3: lower voxel_size"
-                )
-        normal_radius = self._scale("normal_radius", voxel)
-        ns = _radius_normals(src, normal_radius, self.normal_max_nn)
-        nt = _radius_normals(tgt, normal_radius, self.normal_max_nn)
-        t2 = time.perf_counter()
-        timings["normals"] = t2 - t1
-        feature_radius = self._scale("feature_radius", voxel)
-        fs = _fpfh(src, ns, feature_radius, self.feature_max_nn)
-        ft = _fpfh(tgt, nt, feature_radius, self.feature_max_nn)
-        timings["features"] = time.perf_counter() - t2
+        src, src_ids, ns, fs = self._describe(source, voxel, "source", timings)
+        tgt, tgt_ids, nt, ft = self._describe(target, voxel, "target", timings)
 
         info: dict[str, Any] = {"voxel_size": voxel, "engine": self.engine, "num_source_points": len(src),
                                 "num_target_points": len(tgt)}
