@@ -34,7 +34,12 @@ coarse-matching and KPConv kernels), extracted with ``git archive``; the others 
   background thread while the current step trains);
 - ``after-2-threads``: ``num_threads=2``, ``prefetch=True``;
 - ``ddp-2x1``: two gloo DDP ranks under ``torchrun``, each ``num_threads=1``, ``prefetch=True`` (a step
-  carries two pairs, one per rank; a different optimisation: batch of 2);
+  carries two pairs, one per rank; a different optimisation: batch of 2), with the Trainer's default
+  ``balance_ranks=True`` (the two pairs of a step are of similar size: :func:`pcreg.training.rank_split`);
+- ``ddp-2x1-strided``: ``ddp-2x1`` with ``balance_ranks=False`` (rank ``r`` takes every second pair of the
+  epoch's order, whatever their sizes);
+- ``ddp-2x1-live``: ``ddp-2x1`` over pairs rendered or cut on access (the ranks read every pair's size first,
+  each its half, then render each pair again when they train it);
 - ``after-live``: ``after`` with every pair rendered (SyntheticScenes) or cut (ScanPairs) when the loop reads
   it, as in ``scripts/train_shipped_model.py`` (the same pairs).
 
@@ -81,6 +86,8 @@ VARIANTS = {
     "after": ({}, {}, 1, False, False),
     "after-2-threads": ({"num_threads": 2}, {}, 1, False, False),
     "ddp-2x1": ({}, {}, 2, False, False),
+    "ddp-2x1-strided": ({"balance_ranks": False}, {}, 2, False, False),
+    "ddp-2x1-live": ({}, {}, 2, True, False),
     "after-live": ({}, {}, 1, True, False),
 }
 DESCRIPTIONS = {
@@ -88,7 +95,9 @@ DESCRIPTIONS = {
     "before-2-threads": "baseline code, torch's default 2 threads",
     "after": "current code, defaults: 1 thread, prefetch",
     "after-2-threads": "current code, 2 threads, prefetch",
-    "ddp-2x1": "current code, 2 DDP ranks x 1 thread, prefetch (2 pairs a step)",
+    "ddp-2x1": "current code, 2 DDP ranks x 1 thread, prefetch, pairs of a step grouped by size (2 pairs a step)",
+    "ddp-2x1-strided": "ddp-2x1 with balance_ranks=False: rank r takes every 2nd pair of the order",
+    "ddp-2x1-live": "ddp-2x1 with the pairs rendered on access (each rank reads its share of sizes first)",
     "after-live": "current code, defaults, pairs rendered on access",
 }
 

@@ -7,9 +7,9 @@ if it had never stopped. Checkpoints are written atomically every ``checkpoint_e
 each epoch, when ``max_time`` runs out and at the end.
 
 Under ``torchrun`` (``torch.distributed`` initialised, world size > 1) the model is wrapped in
-:class:`torch.nn.parallel.DistributedDataParallel` (gloo on CPU, nccl on GPUs): rank ``r`` takes every
-``world``-th pair of the epoch's order, gradients are averaged by DDP, rank 0 validates and writes the
-checkpoints.
+:class:`torch.nn.parallel.DistributedDataParallel` (gloo on CPU, nccl on GPUs): each step trains ``world``
+pairs of the epoch's order, one per rank, grouped by size (:func:`rank_split`: every step waits for its
+slowest rank), gradients are averaged by DDP, rank 0 validates and writes the checkpoints.
 
 Throughput (``benchmarks/bench_training.py``): by default a run uses one torch and one numba thread
 (``num_threads=1``) and prepares the next pair in a background thread while the current step trains
@@ -38,7 +38,7 @@ from ._prefetch import StepPrefetcher, prefetch_supported, thread_limit
 from .checkpoint import load_checkpoint, save_checkpoint
 from .recipe import TrainingRecipe
 
-__all__ = ["Trainer", "TrainingState", "CHECKPOINT_NAME", "VALIDATION_RTE_VOXELS", "as_recipe"]
+__all__ = ["Trainer", "TrainingState", "CHECKPOINT_NAME", "VALIDATION_RTE_VOXELS", "as_recipe", "rank_split"]
 
 logger = logging.getLogger(__name__)
 
@@ -107,6 +107,58 @@ def _seed(*parts: int) -> int:
     return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, dtype=np.uint64)[0] >> 1)
 
 
+BALANCE_WINDOW = 16
+"""Steps per window of :func:`rank_split`: pairs are grouped by size only among ``BALANCE_WINDOW * world``
+neighbours of the epoch's order, so the epoch's order still decides which pairs share a step, roughly."""
+
+
+def rank_split(order: np.ndarray, world: int, sizes: np.ndarray | None = None, *,
+               window: int = BALANCE_WINDOW) -> np.ndarray:
+    """The pairs of each distributed step: row ``s`` holds the ``world`` pairs step ``s`` trains, column ``r``
+    rank ``r``'s.
+
+    Without ``sizes``: strided, row ``s`` is ``order[s * world:(s + 1) * world]``. With ``sizes`` (the cost
+    of each pair, e.g. its point count): the order is cut into windows of ``window * world`` pairs; in each,
+    the pairs sorted by decreasing size (ties keep the epoch's order) are dealt out ``world`` at a time, so
+    that the pairs of a step are of similar size (DDP makes every rank wait for the slowest one at every
+    step), and the window's steps run in the order of their earliest pair in ``order``. Pairs past the
+    last whole step (``len(order) % world``) are left out, as in the strided split.
+
+    Args:
+        order: the epoch's order (a permutation of the pair indices).
+        world: number of ranks, >= 1.
+        sizes: cost of every pair, indexed by pair index (None: strided).
+        window: steps per window, >= 1.
+
+    Returns:
+        int64 pair indices.
+
+    Shape:
+        - order: (P,); sizes: (>= max(order) + 1,) -> (P // world, world)
+
+    Examples:
+        >>> rank_split(np.arange(6), 2).tolist()
+        [[0, 1], [2, 3], [4, 5]]
+        >>> rank_split(np.arange(6), 2, np.array([9, 1, 8, 2, 7, 3])).tolist()
+        [[0, 2], [3, 1], [4, 5]]
+    """
+    order = np.asarray(order, dtype=np.int64)
+    steps = len(order) // world
+    table = order[: steps * world].reshape(steps, world)
+    if sizes is None or world == 1:
+        return table.copy()
+    sizes = np.asarray(sizes)
+    out = np.empty_like(table)
+    for start in range(0, steps, window):
+        chunk = order[start * world: min(start + window, steps) * world]
+        position = np.arange(len(chunk))
+        ranked = np.lexsort((position, -sizes[chunk]))  # largest first, ties in the epoch's order
+        groups = ranked.reshape(-1, world)
+        groups = groups[np.argsort(groups.min(axis=1), kind="stable")]  # steps in order of their first pair
+        out[start: start + len(groups)] = chunk[groups]
+    return out
+
+
 class Trainer:
     """Train an :class:`~pcreg.models.MTPCR` on pairs with known ``T_target_source`` (CAST's recipe).
 
@@ -140,6 +192,13 @@ class Trainer:
             a run's result independent of the machine's core count (torch's reductions round differently
             with other thread counts). To train on more cores, run DDP ranks of one thread each
             (``torchrun --nproc_per_node=N``): N pairs per step, a batch of N.
+        balance_ranks: under DDP, group the pairs of each step by size (:func:`rank_split` with every pair's
+            point count, ``min(points, max_points)`` per cloud, read from ``train`` once per epoch, each rank
+            reading its share) instead of taking every ``world``-th pair. The pairs' step times vary about
+            tenfold (0.2-3 s for the shipped model's data), and DDP waits for the slowest rank at every step:
+            see ``docs/benchmarks/throughput.md``. Each epoch still trains the same pairs; which of them share
+            a step changes, so a DDP run resumes exactly only with the setting it was written with. No effect
+            in one process. Default True.
 
     Attributes:
         recipe: the :class:`~pcreg.training.TrainingRecipe` in use.
@@ -186,6 +245,7 @@ class Trainer:
         on_epoch_end: Callable[[Trainer, dict[str, float]], None] | None = None,
         prefetch: bool = True,
         num_threads: int | None = _DEFAULT_THREADS,
+        balance_ranks: bool = True,
     ) -> None:
         from ..validation import check_scalar
 
@@ -203,6 +263,8 @@ class Trainer:
         self.on_epoch_end = on_epoch_end
         self.prefetch = check_bool(prefetch, "prefetch")
         self.num_threads = check_scalar(num_threads, "num_threads", kind=int, min=1, allow_none=True)
+        self.balance_ranks = check_bool(balance_ranks, "balance_ranks")
+        self._sizes: tuple[int, np.ndarray] | None = None  # (len(train), point counts) of a fixed dataset
         r = self.recipe
         loss = dataclasses.replace(LossConfig.preset(r.loss), use_overlap_head=self.config.coarse.use_overlap_head)
         self.criterion = MTPCRLoss(loss)
@@ -225,7 +287,7 @@ class Trainer:
         if self.checkpoint_path is None or _distributed()[0] != 0:
             return None
         state = {"format": CHECKPOINT_FORMAT, "config": self.config.to_dict(), "recipe": self.recipe.to_dict(),
-                 "random_state": self.random_state,
+                 "random_state": self.random_state, "balance_ranks": self.balance_ranks,
                  "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                  "scheduler": self.scheduler.state_dict(), "state": self.state.to_dict()}
         return save_checkpoint(state, self.checkpoint_path)
@@ -256,8 +318,37 @@ class Trainer:
         for group in self.optimizer.param_groups:  # a checkpoint written by the unfused optimizer resumes fused
             group.update(fused=True, foreach=None)
         self.scheduler.load_state_dict(ckpt["scheduler"])
-        self.state = TrainingState(**ckpt["state"])
+        state = TrainingState(**ckpt["state"])
+        saved_balance = bool(ckpt.get("balance_ranks", False))  # older checkpoints: the strided split
+        if _distributed()[1] > 1 and state.position > 0 and saved_balance != self.balance_ranks:
+            raise ValueError(f"the checkpoint {str(path)!r} stopped inside an epoch of a DDP run with "
+                             f"balance_ranks={saved_balance}: resume it with balance_ranks={saved_balance}, which "
+                             "decides the pairs of each rank")
+        self.state = state
         logger.info("resumed from %s at epoch %d, step %d", path, self.state.epoch, self.state.global_step)
+
+    def _pair_sizes(self, train: Sequence[Any], order: np.ndarray, rank: int, world: int) -> np.ndarray:
+        """Points the network takes from each pair of ``train`` (``min(points, max_points)`` per cloud), read by
+        the ranks in shares and gathered; kept across epochs for a dataset without ``set_epoch``."""
+        import torch.distributed as dist
+
+        fixed = not hasattr(train, "set_epoch")
+        if fixed and self._sizes is not None and self._sizes[0] == len(train):
+            return self._sizes[1]
+        limit = self.config.backbone.max_points or math.inf
+        share = {}
+        for index in order[rank::world]:
+            pair = train[int(index)]
+            share[int(index)] = int(min(len(pair.source), limit) + min(len(pair.target), limit))
+        shares: list[Any] = [None] * world
+        dist.all_gather_object(shares, share)
+        sizes = np.zeros(len(train), dtype=np.int64)
+        for part in shares:
+            for index, size in part.items():
+                sizes[index] = size
+        if fixed:
+            self._sizes = (len(train), sizes)
+        return sizes
 
     # -- one step ----------------------------------------------------------------------------------------
 
@@ -406,10 +497,13 @@ class Trainer:
             if hasattr(train, "set_epoch"):
                 train.set_epoch(st.epoch)
             order = np.random.default_rng(_seed(self.random_state, st.epoch)).permutation(len(train))
-            per_rank = len(order) // world if world > 1 else len(order)
-            if per_rank == 0:
+            if len(order) < world:
                 raise ValueError(f"{len(train)} training pairs cannot be split over {world} processes")
-            mine = order[: per_rank * world][rank::world] if world > 1 else order
+            if world > 1:
+                sizes = self._pair_sizes(train, order, rank, world) if self.balance_ranks else None
+                mine = rank_split(order, world, sizes)[:, rank]
+            else:
+                mine = order
             if self.recipe.max_steps_per_epoch is not None:
                 mine = mine[: self.recipe.max_steps_per_epoch]
             teacher = st.epoch < self.recipe.pretrain_epochs

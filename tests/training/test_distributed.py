@@ -51,3 +51,6 @@ def test_ddp_two_cpu_ranks(tmp_path):
     # 2 pairs over 2 ranks: one step per epoch each, 2 epochs; rank 0 alone wrote the checkpoint
     assert [(tmp_path / f"rank{r}_steps.txt").read_text().split() for r in (0, 1)] == [["2", "2"]] * 2
     assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [CHECKPOINT_NAME]
+    # balance_ranks: the larger pair goes to rank 0 in both epochs, whatever the epoch's order
+    big, small = (tmp_path / "names.txt").read_text().split()
+    assert [(tmp_path / f"rank{r}_pairs.txt").read_text().split() for r in (0, 1)] == [[big, big], [small, small]]

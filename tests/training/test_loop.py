@@ -236,3 +236,18 @@ def test_bad_training_data(toy_pairs):
     p = toy_pairs[0]
     with pytest.raises(ValueError, match="no T_target_source"):
         trainer.fit([RegistrationPair(p.source, p.target, None)])
+
+
+def test_a_ddp_checkpoint_inside_an_epoch_resumes_only_with_its_split(one_step_run, toy_pairs, tmp_path, monkeypatch):
+    """balance_ranks decides each rank's pairs: a DDP run stopped mid-epoch resumes with the split it was written
+    with (a checkpoint without the key predates the option: the strided split)."""
+    ckpt = load_checkpoint(one_step_run / CHECKPOINT_NAME)
+    assert ckpt["balance_ranks"] is True
+    del ckpt["balance_ranks"]
+    ckpt["state"]["position"] = 1
+    (tmp_path / "old").mkdir()
+    save_checkpoint(ckpt, tmp_path / "old" / CHECKPOINT_NAME)
+    monkeypatch.setattr(loop_mod, "_distributed", lambda: (0, 2))
+    trainer = Trainer(toy_model(0), recipe(epochs=1, max_steps_per_epoch=1), checkpoint_dir=tmp_path / "old", verbose=0)
+    with pytest.raises(ValueError, match=r"balance_ranks=False"):
+        trainer.fit(toy_pairs, resume=True)
