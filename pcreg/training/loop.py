@@ -193,12 +193,14 @@ class Trainer:
             with other thread counts). To train on more cores, run DDP ranks of one thread each
             (``torchrun --nproc_per_node=N``): N pairs per step, a batch of N.
         balance_ranks: under DDP, group the pairs of each step by size (:func:`rank_split` with every pair's
-            point count, ``min(points, max_points)`` per cloud, read from ``train`` once per epoch, each rank
-            reading its share) instead of taking every ``world``-th pair. The pairs' step times vary about
-            tenfold (0.2-3 s for the shipped model's data), and DDP waits for the slowest rank at every step:
-            see ``docs/benchmarks/throughput.md``. Each epoch still trains the same pairs; which of them share
-            a step changes, so a DDP run resumes exactly only with the setting it was written with. No effect
-            in one process. Default True.
+            point count, ``min(points, max_points)`` per cloud) instead of taking every ``world``-th pair. The
+            pairs' step times vary about tenfold (0.2-3 s for the shipped model's data), and DDP waits for the
+            slowest rank at every step (``docs/benchmarks/throughput.md``). The sizes are read from ``train``
+            once per :meth:`fit`, each rank reading its share; a dataset with ``set_epoch`` (new pairs every
+            epoch) keeps the strided split, since reading its sizes every epoch would cost about what the
+            grouping saves. Each epoch still trains the same pairs; which of them share a step changes, so a
+            DDP run resumes exactly only with the setting it was written with. No effect in one process.
+            Default True.
 
     Attributes:
         recipe: the :class:`~pcreg.training.TrainingRecipe` in use.
@@ -264,7 +266,7 @@ class Trainer:
         self.prefetch = check_bool(prefetch, "prefetch")
         self.num_threads = check_scalar(num_threads, "num_threads", kind=int, min=1, allow_none=True)
         self.balance_ranks = check_bool(balance_ranks, "balance_ranks")
-        self._sizes: tuple[int, np.ndarray] | None = None  # (len(train), point counts) of a fixed dataset
+        self._sizes: np.ndarray | None = None  # point counts of the pairs of the current fit
         r = self.recipe
         loss = dataclasses.replace(LossConfig.preset(r.loss), use_overlap_head=self.config.coarse.use_overlap_head)
         self.criterion = MTPCRLoss(loss)
@@ -327,27 +329,25 @@ class Trainer:
         self.state = state
         logger.info("resumed from %s at epoch %d, step %d", path, self.state.epoch, self.state.global_step)
 
-    def _pair_sizes(self, train: Sequence[Any], order: np.ndarray, rank: int, world: int) -> np.ndarray:
-        """Points the network takes from each pair of ``train`` (``min(points, max_points)`` per cloud), read by
-        the ranks in shares and gathered; kept across epochs for a dataset without ``set_epoch``."""
+    def _pair_sizes(self, train: Sequence[Any], rank: int, world: int) -> np.ndarray:
+        """Points the network takes from each pair of ``train`` (``min(points, max_points)`` per cloud): each rank
+        reads every ``world``-th pair, the ranks gather them; read once per :meth:`fit` of the same data."""
         import torch.distributed as dist
 
-        fixed = not hasattr(train, "set_epoch")
-        if fixed and self._sizes is not None and self._sizes[0] == len(train):
-            return self._sizes[1]
+        if self._sizes is not None:
+            return self._sizes
         limit = self.config.backbone.max_points or math.inf
         share = {}
-        for index in order[rank::world]:
-            pair = train[int(index)]
-            share[int(index)] = int(min(len(pair.source), limit) + min(len(pair.target), limit))
+        for index in range(rank, len(train), world):
+            pair = train[index]
+            share[index] = int(min(len(pair.source), limit) + min(len(pair.target), limit))
         shares: list[Any] = [None] * world
         dist.all_gather_object(shares, share)
         sizes = np.zeros(len(train), dtype=np.int64)
         for part in shares:
             for index, size in part.items():
                 sizes[index] = size
-        if fixed:
-            self._sizes = (len(train), sizes)
+        self._sizes = sizes
         return sizes
 
     # -- one step ----------------------------------------------------------------------------------------
@@ -476,6 +476,7 @@ class Trainer:
         if check_bool(resume, "resume"):
             self._resume()
         rank, world = _distributed()
+        self._sizes = None
         net: nn.Module = _LossModule(self.model, self.criterion)
         if world > 1:
             from torch.nn.parallel import DistributedDataParallel
@@ -500,7 +501,8 @@ class Trainer:
             if len(order) < world:
                 raise ValueError(f"{len(train)} training pairs cannot be split over {world} processes")
             if world > 1:
-                sizes = self._pair_sizes(train, order, rank, world) if self.balance_ranks else None
+                balance = self.balance_ranks and not hasattr(train, "set_epoch")
+                sizes = self._pair_sizes(train, rank, world) if balance else None
                 mine = rank_split(order, world, sizes)[:, rank]
             else:
                 mine = order

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from pcreg.training import Trainer, rank_split
+from pcreg.training.loop import _seed
 
 
 @pytest.mark.parametrize("world", [1, 2, 3])
@@ -66,3 +67,62 @@ def test_balance_ranks_must_be_a_flag():
 
     with pytest.raises(TypeError, match="balance_ranks"):
         Trainer(toy_model(), balance_ranks="yes")
+
+
+class _Epochs(list):
+    """A dataset that draws new pairs every epoch (it has ``set_epoch``)."""
+
+    def set_epoch(self, epoch):
+        pass
+
+
+def _ranks_pairs(train, monkeypatch, **options):
+    """The pairs rank 0 of 2 trains in one epoch of ``Trainer._fit`` (steps recorded, not run; the other rank's
+    share of the sizes filled in as ``all_gather_object`` would)."""
+    import torch.distributed as dist
+
+    from pcreg.losses import LOSS_TERMS
+    from pcreg.training.loop import _LossModule
+    from tests.training._toy import toy_model
+
+    def gather(shares, share):
+        shares[0] = share
+        shares[1] = {k: len(train[k].source) + len(train[k].target) for k in range(1, len(train), 2)}
+
+    monkeypatch.setattr(dist, "all_gather_object", gather)
+    trainer = Trainer(toy_model(), {"epochs": 1, "pretrain_epochs": 0}, verbose=0, random_state=5, **options)
+    trained = []
+
+    def step(net, data, mine, position, teacher, prepared=None):
+        trained.append(int(mine[position]))
+        return dict.fromkeys((*LOSS_TERMS, "total"), 0.0)
+
+    trainer._step = step
+    trainer._fit(_LossModule(trainer.model, trainer.criterion), train, None, 0, 2, None)
+    order = np.random.default_rng(_seed(5, 0)).permutation(len(train))  # the loop's order of epoch 0
+    return trained, order
+
+
+def _pairs(sizes):
+    from pcreg.data import RegistrationPair
+
+    rng = np.random.default_rng(0)
+    return [RegistrationPair(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), np.eye(4), name=f"p{k}")
+            for k, n in enumerate(sizes)]
+
+
+def test_the_trainer_gives_rank_0_its_column_of_the_balanced_split(monkeypatch):
+    sizes = [50, 300, 120, 80, 260, 10, 200, 30]
+    trained, order = _ranks_pairs(_pairs(sizes), monkeypatch)
+    expected = rank_split(order, 2, 2 * np.array(sizes))[:, 0]
+    assert trained == expected.tolist()
+    assert trained != order[0::2].tolist()  # not the strided split
+
+
+@pytest.mark.parametrize("case", ["balance_ranks=False", "set_epoch"])
+def test_the_strided_split_without_balancing_or_for_new_pairs_every_epoch(monkeypatch, case):
+    sizes = [50, 300, 120, 80, 260, 10, 200, 30]
+    train = _Epochs(_pairs(sizes)) if case == "set_epoch" else _pairs(sizes)
+    options = {"balance_ranks": False} if case == "balance_ranks=False" else {}
+    trained, order = _ranks_pairs(train, monkeypatch, **options)
+    assert trained == order[0::2].tolist()
