@@ -55,38 +55,49 @@ def validation_pairs(scans: tuple[str, ...], pairs: int, synthetic: int, bands: 
                       scan_seed=SCAN_SEED, synthetic_seed=SYNTHETIC_SEED, bands=tuple(bands))
 
 
-def evaluate(reg, groups, vote: bool = False) -> tuple[dict, list[dict]]:
-    """{(dataset, band): (MT-PCR successes, MT-PCR + ICP successes, voting successes or None, pairs)}, and one
-    record per pair. With ``vote``, also MT-PCR + ICP in a :class:`~pcreg.registration.VotingRegistrator` (its
-    defaults: 8 views, agreement within 2 degrees and one classical voxel)."""
+def evaluate(reg, groups, vote_angles: tuple[float, ...] = ()) -> tuple[dict, list[dict]]:
+    """{(dataset, band): (MT-PCR successes, MT-PCR + ICP successes, [voting successes per angle], pairs)}, and
+    one record per pair. For each of ``vote_angles``, also MT-PCR + ICP in a
+    :class:`~pcreg.registration.VotingRegistrator` with that ``turn_angle`` (its other defaults: 8 views,
+    agreement within 2 degrees and one classical voxel)."""
     from bench_accuracy import is_registered, pose_errors
 
     from pcreg.registration import ICPRegistrator, VotingRegistrator
 
     out, records = {}, []
     for (dataset, band), items in groups.items():
-        alone = refined = voted = 0
+        alone = refined = 0
+        voted = [0] * len(vote_angles)
         for pair, voxel, data_voxel in items:
             reg.set_params(voxel_size=data_voxel)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 T = reg.register(pair.source, pair.target).transformation
                 T_icp = ICPRegistrator(voxel_size=voxel).register(pair.source, pair.target, init=T).transformation
-                T_vote = VotingRegistrator(reg, ICPRegistrator(voxel_size=voxel)).register(
-                    pair.source, pair.target).transformation if vote else None
+                T_votes = [VotingRegistrator(reg, ICPRegistrator(voxel_size=voxel), turn_angle=angle).register(
+                    pair.source, pair.target).transformation for angle in vote_angles]
             errors = pose_errors(T, pair, voxel), pose_errors(T_icp, pair, voxel)
             alone += is_registered(*errors[0])
             refined += is_registered(*errors[1])
             record = dict(data=dataset, band=band, name=pair.name, overlap=float(pair.overlap),
                           rre=float(errors[0][0]), rte_voxels=float(errors[0][1]),
                           rre_icp=float(errors[1][0]), rte_icp_voxels=float(errors[1][1]))
-            if vote:
+            for k, (angle, T_vote) in enumerate(zip(vote_angles, T_votes)):
                 e = pose_errors(T_vote, pair, voxel)
-                voted += is_registered(*e)
-                record.update(rre_vote=float(e[0]), rte_vote_voxels=float(e[1]))
+                voted[k] += is_registered(*e)
+                suffix = "vote" if k == 0 and len(vote_angles) == 1 else f"vote_{angle:g}"
+                record.update({f"rre_{suffix}": float(e[0]), f"rte_{suffix}_voxels": float(e[1])})
             records.append(record)
-        out[(dataset, band)] = (alone, refined, voted if vote else None, len(items))
+        out[(dataset, band)] = (alone, refined, voted, len(items))
     return out, records
+
+
+def _default_turn_angle() -> float:
+    import inspect
+
+    from pcreg.registration import VotingRegistrator
+
+    return float(inspect.signature(VotingRegistrator).parameters["turn_angle"].default)
 
 
 def _models(weights: list[str], checkpoints: list[Path]):
@@ -127,6 +138,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch and numba threads (default 1)")
     ap.add_argument("--vote", action="store_true",
                     help="also measure MT-PCR + ICP in a VotingRegistrator (8 views: about 8 times slower)")
+    ap.add_argument("--vote-turn-angle", type=float, nargs="+", default=None,
+                    help="with --vote: the VotingRegistrator turn_angle(s) to measure, degrees (default its own)")
     ap.add_argument("--pose-hypotheses", type=int, default=None,
                     help="override inference.num_hypotheses (0: inference.pose='svd', CAST's single weighted SVD)")
     args = ap.parse_args(argv)
@@ -152,6 +165,11 @@ def main(argv=None) -> int:
     except FileNotFoundError as exc:
         ap.error(str(exc))
 
+    if args.vote_turn_angle is not None and not args.vote:
+        ap.error("--vote-turn-angle needs --vote")
+    if args.vote_turn_angle is not None and not all(0 < a <= 180 for a in args.vote_turn_angle):
+        ap.error("--vote-turn-angle: angles in (0, 180] degrees")
+    angles = () if not args.vote else tuple(args.vote_turn_angle or (_default_turn_angle(),))
     set_threads(args.threads)
     groups = validation_pairs(scans, args.pairs, args.synthetic, args.bands, args.max_rotation)
     rows, totals, records = [], [], []
@@ -160,17 +178,21 @@ def main(argv=None) -> int:
             inference = dict(inference__pose="svd") if args.pose_hypotheses == 0 else \
                 dict(inference__pose="hypotheses", inference__num_hypotheses=args.pose_hypotheses)
             reg.model_.config = reg.model_.config.replace(**inference)
-        counts, pair_records = evaluate(reg, groups, vote=args.vote)
+        counts, pair_records = evaluate(reg, groups, vote_angles=angles)
         records.extend(dict(model=name, **r) for r in pair_records)
         for (dataset, band), (alone, refined, voted, n) in counts.items():
             rows.append([name, dataset, band, n, f"{alone} ({alone / n:.1%})", f"{refined} ({refined / n:.1%})"]
-                        + ([f"{voted} ({voted / n:.1%})"] if args.vote else []))
-        real = [(refined, n) for (dataset, _), (_, refined, _, n) in counts.items() if dataset == "real scans"]
-        totals.append([name, f"{sum(r for r, _ in real)} / {sum(n for _, n in real)}"])
-    print(markdown_table(["model", "data", "band", "pairs", "MT-PCR", "MT-PCR + ICP"]
-                         + (["MT-PCR + ICP, voting"] if args.vote else []), rows))
+                        + [f"{v} ({v / n:.1%})" for v in voted])
+        real = [(refined, voted, n) for (dataset, _), (_, refined, voted, n) in counts.items()
+                if dataset == "real scans"]
+        pairs = sum(n for _, _, n in real)
+        totals.append([name, f"{sum(r for r, _, _ in real)} / {pairs}"]
+                      + [f"{sum(v[k] for _, v, _ in real)} / {pairs}" for k in range(len(angles))])
+    voting = [f"MT-PCR + ICP, voting {a:g} deg" for a in angles]
+    print(markdown_table(["model", "data", "band", "pairs", "MT-PCR", "MT-PCR + ICP"] + voting, rows))
     print()
-    print(markdown_table(["model", "MT-PCR + ICP successes, real scans, all bands"], totals))
+    print(markdown_table(["model", "MT-PCR + ICP successes, real scans, all bands"]
+                         + [f"{v}, all bands" for v in voting], totals))
     if args.pairs_json is not None:
         write_text_atomic(args.pairs_json, json.dumps(records, indent=1) + "\n")
     return 0

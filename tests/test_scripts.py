@@ -92,6 +92,26 @@ def test_validation_on_the_validation_split_writes_every_pair(tmp_path):
     assert all(r["rre"] >= 0 and r["rte_icp_voxels"] >= 0 and 0.3 <= r["overlap"] <= 0.9 for r in records)
 
 
+def test_validation_votes_at_each_turn_angle(tmp_path):
+    _data_or_skip()
+    out = tmp_path / "pairs.json"
+    proc = _run(VALIDATE, "--weights", "cpu-small", "--pairs", "1", "--bands", "30-90 %", "--vote",
+                "--vote-turn-angle", "45", "90", "--pairs-json", str(out))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "| MT-PCR + ICP, voting 45 deg | MT-PCR + ICP, voting 90 deg |" in proc.stdout
+    assert "voting 90 deg, all bands" in proc.stdout
+    (record,) = json.loads(out.read_text())
+    assert record["rre_vote_45"] >= 0 and record["rte_vote_90_voxels"] >= 0
+
+
+@pytest.mark.parametrize("args, match", [(["--vote-turn-angle", "90"], "--vote-turn-angle needs --vote"),
+                                         (["--vote", "--vote-turn-angle", "0"], "angles in (0, 180]")])
+def test_validation_refuses_bad_vote_angles(args, match):
+    _data_or_skip()
+    proc = _run(VALIDATE, *args, timeout=120)
+    assert proc.returncode == 2 and match in proc.stderr
+
+
 def test_validation_pairs_are_the_benchmarks_at_the_validation_seeds():
     scans = _data_or_skip()
     validate = _import_script("validate_shipped_model")
