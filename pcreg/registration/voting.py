@@ -35,7 +35,9 @@ class VotingRegistrator(BaseRegistrator):
         registrator: the Registrator run on every view (it must use ``init``, as MT-PCR does; a global
             method that ignores it gives every turned view the same answer).
         refiner: refines each view's pose from it (e.g. an :class:`ICPRegistrator`), or None.
-        turn_angle: degrees, in (0, 180].
+        turn_angle: degrees, in (0, 180]. The default 90 was chosen among 45, 90 and 135 on the validation
+            pairs of ``scripts/validate_shipped_model.py`` with the recommended weights (MT-PCR + ICP
+            successes over its three bands, 144 pairs: 58, 61, 56; one run 48).
         axes: the axes to turn about: a string of distinct letters from ``"xyz"`` (``""``: no turns).
         swap: add the swapped pair as a view.
         rotation_tolerance: degrees; two poses agree within it (and ``translation_tolerance``).
@@ -77,7 +79,7 @@ class VotingRegistrator(BaseRegistrator):
         registrator: BaseRegistrator,
         refiner: BaseRegistrator | None = None,
         *,
-        turn_angle: float = 45.0,
+        turn_angle: float = 90.0,
         axes: str = "xyz",
         swap: bool = True,
         rotation_tolerance: float = 2.0,

@@ -121,7 +121,7 @@ def test_an_init_starts_every_view(pair):
     np.testing.assert_allclose(calls[0]["init"], init)
     moved_centroid = source.mean(0) @ init[:3, :3].T + init[:3, 3]
     turn = calls[1]["init"] @ invert_transform(init)
-    assert float(rotation_angle(turn)) == pytest.approx(45.0)
+    assert float(rotation_angle(turn)) == pytest.approx(90.0)  # the default turn_angle
     np.testing.assert_allclose(turn[:3, :3] @ moved_centroid + turn[:3, 3], moved_centroid, atol=1e-12)
     np.testing.assert_allclose(calls[-1]["init"], invert_transform(init), atol=1e-12)
 
