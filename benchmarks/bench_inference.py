@@ -238,8 +238,9 @@ def _profile_pair():
     return tuple(c[rng.choice(len(c), PROFILE_POINTS, replace=False)] for c in (pair.source, pair.target))
 
 
-def _first_call_process(weights: str) -> dict:
-    """In a fresh process: the first and a warm ``register`` (seconds) and the peak resident memory (MB)."""
+def _first_call_process(weights: str, warm_up: bool = False) -> dict:
+    """In a fresh process: the first and a warm ``register`` (seconds) and the peak resident memory (MB); with
+    ``warm_up``, after ``MTPCRRegistrator.warm_up()`` (its seconds under "warm_up"; absent from older code)."""
     code = f"""
 import json, time, warnings
 import numpy as np
@@ -255,9 +256,13 @@ def status(key):  # kB -> MB, from /proc/self/status (Linux)
     return next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith(key)) / 1024
 base = status("VmRSS")
 open("/proc/self/clear_refs", "w").write("5")  # the high-water mark restarts from here
+t0 = time.perf_counter()
+if {warm_up!r} and hasattr(reg, "warm_up"):
+    reg.warm_up()
+warm_up = time.perf_counter() - t0
 t0 = time.perf_counter(); reg.register(source, target); first = time.perf_counter() - t0
 t0 = time.perf_counter(); reg.register(source, target); warm = time.perf_counter() - t0
-print(json.dumps(dict(first=first, warm=warm, peak_mb=status("VmHWM"), before_mb=base)))
+print(json.dumps(dict(first=first, warm=warm, warm_up=warm_up, peak_mb=status("VmHWM"), before_mb=base)))
 """
     # run where ``import pcreg`` finds the same code as this process (the working tree or a baseline's)
     import pcreg
@@ -271,6 +276,13 @@ print(json.dumps(dict(first=first, warm=warm, peak_mb=status("VmHWM"), before_mb
                   "print(time.perf_counter() - t0)")
     out = subprocess.run([sys.executable, "-c", scipy_code], capture_output=True, text=True, check=True, cwd=cwd)
     return {**result, "scipy_linalg": float(out.stdout.strip().splitlines()[-1])}
+
+
+def _warmed_up_process(weights: str) -> dict | None:
+    """:func:`_first_call_process` after ``warm_up()``, or None where the code has no ``warm_up``."""
+    from pcreg.registration import MTPCRRegistrator
+
+    return _first_call_process(weights, warm_up=True) if hasattr(MTPCRRegistrator, "warm_up") else None
 
 
 def stage_times(weights: str, repeats: int) -> dict:
@@ -292,7 +304,7 @@ def stage_times(weights: str, repeats: int) -> dict:
             runs.append({**clock.totals, "total": total})
     median = {k: float(np.median([r.get(k, 0.0) for r in runs])) for k in (*PROFILE_STAGES, "total")}
     median["other"] = median["total"] - sum(median[k] for k in PROFILE_STAGES)
-    return {**median, "fresh": _first_call_process(weights)}
+    return {**median, "fresh": _first_call_process(weights), "warmed_up": _warmed_up_process(weights)}
 
 
 def _baseline_stage_times(revision: str, weights: str, repeats: int) -> dict:
@@ -339,6 +351,10 @@ def profile(weights: str, repeats: int, baseline: str | None) -> str:
             "peak resident "
             f"memory during the two calls {fresh['peak_mb']:.0f} MB, of which {fresh['before_mb']:.0f} MB before "
             f"them (interpreter, torch, the weights).")
+    warmed = after.get("warmed_up")
+    if warmed is not None:
+        text += (f" After `reg.warm_up()` (which took {warmed['warm_up']:.2f} s, in another fresh process): first "
+                 f"call {warmed['first']:.2f} s, warm call {warmed['warm']:.2f} s.")
     if before is not None:
         b = before["fresh"]
         text += (f" Before: first call {b['first']:.2f} s, warm call {b['warm']:.2f} s, peak {b['peak_mb']:.0f} MB "

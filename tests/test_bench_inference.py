@@ -21,6 +21,7 @@ def test_profile_quick_lists_every_stage():
     for stage in (*PROFILE_STAGES, "other", "total"):
         assert f"| {stage} |" in out.stdout
     assert "first call" in out.stdout and "peak resident memory" in out.stdout
+    assert "After `reg.warm_up()` (which took" in out.stdout
 
 
 def test_stage_clock_skips_callables_a_revision_lacks():

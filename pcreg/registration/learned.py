@@ -474,6 +474,40 @@ class MTPCRRegistrator(BaseRegistrator):
                           ConvergenceWarning, stacklevel=3)
         return RegistrationResult(T, fitness=fitness, inlier_rmse=rmse, converged=out.converged, info=info)
 
+    def warm_up(self) -> MTPCRRegistrator:
+        """Pay the one-time costs of a process's first :meth:`register` now, on a small synthetic pair.
+
+        Those costs: numba's set-up of its CPU target (its registries, which import ``scipy.linalg`` for a BLAS
+        check), loading the cached numba kernels a registration uses, and torch's first-call costs; about
+        0.7 s on the benchmark machine (``docs/benchmarks/inference.md``). A process that loads the model
+        and then answers requests calls it after loading, so that the first request takes about what the
+        others do; a script that registers once gains nothing (the same costs, paid earlier). It changes no
+        result and no parameter.
+
+        Returns:
+            self.
+
+        Raises:
+            NotFittedError: no weights yet (``fit`` or ``from_pretrained`` first).
+
+        Examples:
+            >>> reg = MTPCRRegistrator.from_pretrained(verbose=0).warm_up()
+        """
+        import warnings
+
+        self._check_is_fitted()
+        unit = self._model_config().voxel_size  # the pair is drawn in network voxels, then put in the user's unit
+        if isinstance(self.voxel_size, (int, float)) and not isinstance(self.voxel_size, bool):
+            unit = float(self.voxel_size)
+        rng = np.random.default_rng(0)
+        xy = rng.uniform(0.0, 40.0, (3000, 2))  # a wavy 40 x 40-voxel sheet and a shifted, noisy copy
+        source = np.column_stack([xy, 2.0 * np.sin(xy[:, 0] / 6.0) * np.cos(xy[:, 1] / 5.0)])
+        target = source + [1.5, -0.5, 0.2] + rng.normal(0.0, 0.1, source.shape)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self.register(source * unit, target * unit)
+        return self
+
     def _current_model(self):
         """``model_`` with the inference options of ``config`` (changing them needs no refit).
 

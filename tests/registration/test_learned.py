@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 from pathlib import Path
 
 import numpy as np
@@ -142,6 +144,8 @@ def test_unfitted_raises(pairs, tmp_path):
         reg.predict(pairs[0].source, pairs[0].target)
     with pytest.raises(NotFittedError):
         reg.save(tmp_path / "x")
+    with pytest.raises(NotFittedError):
+        reg.warm_up()
     assert not (tmp_path / "x").exists()
 
 
@@ -393,3 +397,37 @@ def test_the_first_registration_does_not_import_torch_dynamo():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_warm_up_leaves_the_first_registration_nothing_to_load_and_changes_no_result():
+    """In a fresh process: after warm_up(), a registration of a real pair compiles or loads no numba kernel
+    (every dispatcher of pcreg already holds the signatures it calls), and its pose is a fresh process's."""
+    import subprocess
+    import sys
+
+    code = """
+import json, sys
+from numba.core.registry import CPUDispatcher
+from pcreg.data import load_lidar_pair
+from pcreg.registration import MTPCRRegistrator
+
+def loaded():
+    return sum(len(v.overloads) for m in list(sys.modules.values()) if getattr(m, "__name__", "").startswith("pcreg")
+               for v in vars(m).values() if isinstance(v, CPUDispatcher))
+
+p = load_lidar_pair()
+reg = MTPCRRegistrator.from_pretrained(verbose=0, voxel_size=0.3)
+if sys.argv[1] == "warm":
+    assert reg.warm_up() is reg and reg.voxel_size == 0.3
+before = loaded()
+T = reg.register(p.source, p.target).transformation
+print(json.dumps({"before": before, "after": loaded(), "T": T.tolist()}))
+"""
+    runs = {}
+    for mode in ("warm", "cold"):
+        out = subprocess.run([sys.executable, "-c", code, mode], capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        runs[mode] = json.loads(out.stdout.strip().splitlines()[-1])
+    assert runs["warm"]["before"] > 0 and runs["warm"]["after"] == runs["warm"]["before"]
+    assert runs["cold"]["after"] > runs["cold"]["before"]  # the check would see a load
+    assert runs["warm"]["T"] == runs["cold"]["T"]
