@@ -62,7 +62,7 @@ class VotingRegistrator(BaseRegistrator):
         >>> source = rng.uniform(0, 1, (400, 3)) * [1.0, 0.6, 0.3]
         >>> T = make_transform(random_rotation(rng, 10.0), [0.05, 0.0, 0.02])
         >>> target = source @ T[:3, :3].T + T[:3, 3]
-        >>> vote = VotingRegistrator(ICPRegistrator(voxel_size=0.05), axes="z", swap=True,
+        >>> vote = VotingRegistrator(ICPRegistrator(voxel_size=0.05), axes="z", swap=True, turn_angle=20.0,
         ...                          translation_tolerance=0.01)
         >>> result = vote.register(source, target)
         >>> [v["name"] for v in result.info["views"]]
