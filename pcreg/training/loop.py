@@ -315,23 +315,23 @@ class Trainer:
                 ["random_state"] if saved_seed != self.random_state else [])
             raise ValueError(f"the checkpoint {str(path)!r} was written with other training settings ({diff}); "
                              "resume with the same ones (epochs may grow)")
-        self.model.load_state_dict(ckpt["model"])
-        self.optimizer.load_state_dict(ckpt["optimizer"])
-        for group in self.optimizer.param_groups:  # a checkpoint written by the unfused optimizer resumes fused
-            group.update(fused=True, foreach=None)
-        self.scheduler.load_state_dict(ckpt["scheduler"])
         state = TrainingState(**ckpt["state"])
         saved_balance = bool(ckpt.get("balance_ranks", False))  # older checkpoints: the strided split
         if _distributed()[1] > 1 and state.position > 0 and saved_balance != self.balance_ranks:
             raise ValueError(f"the checkpoint {str(path)!r} stopped inside an epoch of a DDP run with "
                              f"balance_ranks={saved_balance}: resume it with balance_ranks={saved_balance}, which "
                              "decides the pairs of each rank")
+        self.model.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        for group in self.optimizer.param_groups:  # a checkpoint written by the unfused optimizer resumes fused
+            group.update(fused=True, foreach=None)
+        self.scheduler.load_state_dict(ckpt["scheduler"])
         self.state = state
         logger.info("resumed from %s at epoch %d, step %d", path, self.state.epoch, self.state.global_step)
 
     def _pair_sizes(self, train: Sequence[Any], rank: int, world: int) -> np.ndarray:
         """Points the network takes from each pair of ``train`` (``min(points, max_points)`` per cloud): each rank
-        reads every ``world``-th pair, the ranks gather them; read once per :meth:`fit` of the same data."""
+        reads every ``world``-th pair, the ranks gather them; read once per :meth:`fit`."""
         import torch.distributed as dist
 
         if self._sizes is not None:

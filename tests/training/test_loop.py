@@ -249,5 +249,8 @@ def test_a_ddp_checkpoint_inside_an_epoch_resumes_only_with_its_split(one_step_r
     save_checkpoint(ckpt, tmp_path / "old" / CHECKPOINT_NAME)
     monkeypatch.setattr(loop_mod, "_distributed", lambda: (0, 2))
     trainer = Trainer(toy_model(0), recipe(epochs=1, max_steps_per_epoch=1), checkpoint_dir=tmp_path / "old", verbose=0)
+    before = flat_weights(trainer.model)
     with pytest.raises(ValueError, match=r"balance_ranks=False"):
         trainer.fit(toy_pairs, resume=True)
+    np.testing.assert_array_equal(flat_weights(trainer.model), before)  # refused before loading anything
+    assert trainer.state.global_step == 0
