@@ -240,7 +240,7 @@ def _profile_pair():
 
 def _first_call_process(weights: str, warm_up: bool = False) -> dict:
     """In a fresh process: the first and a warm ``register`` (seconds) and the peak resident memory (MB); with
-    ``warm_up``, after ``MTPCRRegistrator.warm_up()`` (its seconds under "warm_up"; absent from older code)."""
+    ``warm_up``, after ``MTPCRRegistrator.warm_up()`` (its seconds under "warm_up")."""
     code = f"""
 import json, time, warnings
 import numpy as np
@@ -257,7 +257,7 @@ def status(key):  # kB -> MB, from /proc/self/status (Linux)
 base = status("VmRSS")
 open("/proc/self/clear_refs", "w").write("5")  # the high-water mark restarts from here
 t0 = time.perf_counter()
-if {warm_up!r} and hasattr(reg, "warm_up"):
+if {warm_up!r}:
     reg.warm_up()
 warm_up = time.perf_counter() - t0
 t0 = time.perf_counter(); reg.register(source, target); first = time.perf_counter() - t0

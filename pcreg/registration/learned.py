@@ -496,13 +496,11 @@ class MTPCRRegistrator(BaseRegistrator):
         import warnings
 
         self._check_is_fitted()
-        unit = self._model_config().voxel_size  # the pair is drawn in network voxels, then put in the user's unit
-        if isinstance(self.voxel_size, (int, float)) and not isinstance(self.voxel_size, bool):
-            unit = float(self.voxel_size)
         rng = np.random.default_rng(0)
         xy = rng.uniform(0.0, 40.0, (3000, 2))  # a wavy 40 x 40-voxel sheet and a shifted, noisy copy
         source = np.column_stack([xy, 2.0 * np.sin(xy[:, 0] / 6.0) * np.cos(xy[:, 1] / 5.0)])
         target = source + [1.5, -0.5, 0.2] + rng.normal(0.0, 0.1, source.shape)
+        unit = self._data_voxel(source, target)  # from voxels to the user's unit, as register resolves it
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self.register(source * unit, target * unit)

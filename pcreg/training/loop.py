@@ -266,7 +266,6 @@ class Trainer:
         self.prefetch = check_bool(prefetch, "prefetch")
         self.num_threads = check_scalar(num_threads, "num_threads", kind=int, min=1, allow_none=True)
         self.balance_ranks = check_bool(balance_ranks, "balance_ranks")
-        self._sizes: np.ndarray | None = None  # point counts of the pairs of the current fit
         r = self.recipe
         loss = dataclasses.replace(LossConfig.preset(r.loss), use_overlap_head=self.config.coarse.use_overlap_head)
         self.criterion = MTPCRLoss(loss)
@@ -331,11 +330,9 @@ class Trainer:
 
     def _pair_sizes(self, train: Sequence[Any], rank: int, world: int) -> np.ndarray:
         """Points the network takes from each pair of ``train`` (``min(points, max_points)`` per cloud): each rank
-        reads every ``world``-th pair, the ranks gather them; read once per :meth:`fit`."""
+        reads every ``world``-th pair, the ranks gather them."""
         import torch.distributed as dist
 
-        if self._sizes is not None:
-            return self._sizes
         limit = self.config.backbone.max_points or math.inf
         share = {}
         for index in range(rank, len(train), world):
@@ -347,7 +344,6 @@ class Trainer:
         for part in shares:
             for index, size in part.items():
                 sizes[index] = size
-        self._sizes = sizes
         return sizes
 
     # -- one step ----------------------------------------------------------------------------------------
@@ -476,7 +472,6 @@ class Trainer:
         if check_bool(resume, "resume"):
             self._resume()
         rank, world = _distributed()
-        self._sizes = None
         net: nn.Module = _LossModule(self.model, self.criterion)
         if world > 1:
             from torch.nn.parallel import DistributedDataParallel
@@ -494,18 +489,17 @@ class Trainer:
              prefetcher: StepPrefetcher | None) -> list[dict[str, float]]:
         start = time.perf_counter()
         st = self.state
+        balance = world > 1 and self.balance_ranks and not hasattr(train, "set_epoch")
+        sizes = None  # the pairs' point counts, read once per fit when balancing
         while st.epoch < self.recipe.epochs:
             if hasattr(train, "set_epoch"):
                 train.set_epoch(st.epoch)
             order = np.random.default_rng(_seed(self.random_state, st.epoch)).permutation(len(train))
             if len(order) < world:
                 raise ValueError(f"{len(train)} training pairs cannot be split over {world} processes")
-            if world > 1:
-                balance = self.balance_ranks and not hasattr(train, "set_epoch")
-                sizes = self._pair_sizes(train, rank, world) if balance else None
-                mine = rank_split(order, world, sizes)[:, rank]
-            else:
-                mine = order
+            if balance and sizes is None:
+                sizes = self._pair_sizes(train, rank, world)
+            mine = rank_split(order, world, sizes)[:, rank]
             if self.recipe.max_steps_per_epoch is not None:
                 mine = mine[: self.recipe.max_steps_per_epoch]
             teacher = st.epoch < self.recipe.pretrain_epochs
