@@ -33,7 +33,7 @@ from torch import Tensor, nn
 
 from ..losses import LOSS_TERMS, LossConfig, MTPCRLoss
 from ..metrics import rotation_error, translation_error
-from ..validation import check_bool
+from ..validation import check_bool, check_scalar
 from ._prefetch import StepPrefetcher, prefetch_supported, thread_limit
 from .checkpoint import load_checkpoint, save_checkpoint
 from .recipe import TrainingRecipe
@@ -136,18 +136,30 @@ def rank_split(order: np.ndarray, world: int, sizes: np.ndarray | None = None, *
     Shape:
         - order: (P,); sizes: (>= max(order) + 1,) -> (P // world, world)
 
+    Raises:
+        ValueError: ``world`` or ``window`` below 1, ``order`` not 1-D or negative, ``sizes`` not 1-D or
+            shorter than ``max(order) + 1``.
+        TypeError: ``world`` or ``window`` not an integer.
+
     Examples:
         >>> rank_split(np.arange(6), 2).tolist()
         [[0, 1], [2, 3], [4, 5]]
         >>> rank_split(np.arange(6), 2, np.array([9, 1, 8, 2, 7, 3])).tolist()
         [[0, 2], [3, 1], [4, 5]]
     """
+    world = check_scalar(world, "world", kind=int, min=1)
+    window = check_scalar(window, "window", kind=int, min=1)
     order = np.asarray(order, dtype=np.int64)
+    if order.ndim != 1 or (order.size and order.min() < 0):
+        raise ValueError(f"order must be a 1-D array of pair indices >= 0, got shape {order.shape}")
     steps = len(order) // world
     table = order[: steps * world].reshape(steps, world)
     if sizes is None or world == 1:
         return table.copy()
     sizes = np.asarray(sizes)
+    if sizes.ndim != 1 or (order.size and len(sizes) <= order.max()):
+        raise ValueError(f"sizes must be 1-D with one entry per pair index (at least {int(order.max()) + 1}), "
+                         f"got shape {sizes.shape}")
     out = np.empty_like(table)
     for start in range(0, steps, window):
         chunk = order[start * world: min(start + window, steps) * world]

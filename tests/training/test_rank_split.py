@@ -62,6 +62,19 @@ def test_steps_follow_the_epochs_order():
     assert firsts == sorted(firsts)
 
 
+@pytest.mark.parametrize("args, kwargs, exc, match", [
+    ((np.arange(4), 0), {}, ValueError, "world must be >= 1"),
+    ((np.arange(4), 2.0), {}, TypeError, "world"),
+    ((np.arange(4), 2), {"window": 0}, ValueError, "window must be >= 1"),
+    ((np.arange(4).reshape(2, 2), 2), {}, ValueError, "order must be a 1-D array"),
+    ((np.array([0, -1]), 2), {}, ValueError, "order must be a 1-D array"),
+    ((np.arange(4), 2, np.ones(3)), {}, ValueError, r"sizes must be 1-D .* \(at least 4\)"),
+])
+def test_bad_inputs_name_themselves(args, kwargs, exc, match):
+    with pytest.raises(exc, match=match):
+        rank_split(*args, **kwargs)
+
+
 def test_balance_ranks_must_be_a_flag():
     from tests.training._toy import toy_model
 
