@@ -471,8 +471,9 @@ class MTPCR(nn.Module):
             return None
         T = hyp.transformations  # (H, 4, 4) float64, best score first
         moved = apply_transform(s_de.to(T.dtype), T).reshape(-1, 3)  # (H * S, 3)
-        dist = KDTree(t_de).knn(moved, 1).distances.reshape(T.shape[0], -1)
-        overlap = (dist < 2.0 * cfg.voxel_size).sum(1)
+        radius = 2.0 * cfg.voxel_size  # farther points only need to be known as farther: the bound prunes the search
+        dist = KDTree(t_de).knn(moved, 1, max_distance=radius).distances.reshape(T.shape[0], -1)
+        overlap = (dist < radius).sum(1)
         return T[int(torch.argmax(overlap))]  # argmax: the first maximum
 
     @torch.no_grad()

@@ -44,6 +44,7 @@ from torch.nn import functional as F
 from ..config import ConfigSection
 from ..ops.neighbors import NEIGHBOR_ORDERS
 from ..validation import check_option
+from ._common import _np, cpu_op
 from .kpconv import _COUNT_MODES, _DISPOSITIONS, _DISTANCE_MODES, _INIT_MODES, KPConv
 
 __all__ = [
@@ -65,6 +66,7 @@ __all__ = [
 
 _SLOPE = 0.1  # LeakyReLU slope, 0.1 in the authors' code too
 POOL_PADDINGS = ("ignore", "zero")
+POOL_BACKENDS = ("auto", "torch", "numba")
 SUBSAMPLE_ORIGINS = ("cloud_min", "zero")
 
 UPSTREAM_OPTIONS: dict[str, Any] = {
@@ -118,7 +120,48 @@ def _cloud_ids(lengths: Tensor | None, n: int, device: torch.device) -> tuple[Te
     return torch.repeat_interleave(torch.arange(len(sizes), device=device), counts), len(sizes)
 
 
-def max_pool(features: Tensor, neighbors: Tensor, padding: str = "ignore") -> Tensor:
+@cpu_op("pcreg::max_pool")
+def _max_pool_op(features: Tensor, neighbors: Tensor, zero_padding: bool, with_rows: bool) -> tuple[Tensor, Tensor]:
+    """Numba max pool of NaN-free features: the pooled (Nq, C) features and, with ``with_rows``, the (Nq, C)
+    int64 feature row of each (-1: none; else an empty (0, C) tensor)."""
+    from ._pool_kernels import max_pool_forward, max_pool_rows
+
+    f, nb = _np(features), _np(neighbors)
+    out = features.new_empty(neighbors.shape[0], features.shape[1])
+    max_pool_forward(f, nb, bool(zero_padding), out.numpy())
+    rows = torch.empty((out.shape[0] if with_rows else 0, out.shape[1]), dtype=torch.long)
+    if with_rows:
+        max_pool_rows(f, nb, out.numpy(), rows.numpy())
+    return out, rows
+
+
+@torch.library.register_fake(_max_pool_op)
+def _(features, neighbors, zero_padding, with_rows):
+    shape = (neighbors.shape[0], features.shape[1])
+    return features.new_empty(shape), features.new_empty((shape[0] if with_rows else 0, shape[1]), dtype=torch.long)
+
+
+def _max_pool_setup_context(ctx, inputs, output):
+    ctx.num_rows = inputs[0].shape[0]
+    ctx.save_for_backward(output[1])
+    ctx.mark_non_differentiable(output[1])
+
+
+def _max_pool_backward(ctx, grad, _):
+    (rows,) = ctx.saved_tensors
+    if grad is None:
+        return None, None, None, None
+    taken = rows >= 0  # each pooled value's gradient goes to the row it came from
+    channels = rows.shape[1]
+    flat = (rows * channels + torch.arange(channels))[taken]
+    df = grad.new_zeros(ctx.num_rows * channels).index_add_(0, flat, grad[taken])
+    return df.view(ctx.num_rows, channels), None, None, None
+
+
+torch.library.register_autograd(_max_pool_op, _max_pool_backward, setup_context=_max_pool_setup_context)
+
+
+def max_pool(features: Tensor, neighbors: Tensor, padding: str = "ignore", *, backend: str = "auto") -> Tensor:
     """Max of the features over each padded neighbourhood.
 
     Args:
@@ -127,6 +170,11 @@ def max_pool(features: Tensor, neighbors: Tensor, padding: str = "ignore") -> Te
         padding: ``"ignore"`` (default): the max over the valid entries only (0 for a neighbourhood with
             none); ``"zero"`` (the authors' ``maxpool``): padding slots hold a zero row, so a row with
             padding pools ``max(0, max over its valid entries)`` per channel.
+        backend: ``"auto"`` (default: ``"numba"`` for float32/float64 CPU features, else ``"torch"``),
+            ``"torch"`` (gather an (Nq, K, C) tensor, then reduce it) or ``"numba"`` (one pass over the
+            neighbour rows, nothing of size (Nq, K, C) built; several times faster on a CPU; features
+            holding a NaN take the torch path, which propagates it). Both give the same values; the
+            gradient goes to one maximum of each neighbourhood (numba: the first, in neighbour order).
 
     Returns:
         (Nq, C) pooled features.
@@ -135,7 +183,8 @@ def max_pool(features: Tensor, neighbors: Tensor, padding: str = "ignore") -> Te
         - features: (Ns, C), neighbors: (Nq, K) -> (Nq, C)
 
     Raises:
-        ValueError: unknown ``padding``.
+        ValueError: unknown ``padding`` or ``backend``; ``backend="numba"`` with features that are not
+            float32/float64 CPU tensors.
 
     Examples:
         >>> import torch
@@ -144,12 +193,19 @@ def max_pool(features: Tensor, neighbors: Tensor, padding: str = "ignore") -> Te
         >>> max_pool(f, nb).flatten(), max_pool(f, nb, padding="zero").flatten()
         (tensor([ 1., -2.,  0.]), tensor([1., 0., 0.]))
     """
-    if check_option(padding, "padding", POOL_PADDINGS) == "zero":
-        padded = torch.cat([features, features.new_zeros((1, features.shape[1]))], dim=0)
-        return padded[neighbors].max(dim=1).values
-    padded = torch.cat([features, features.new_full((1, features.shape[1]), -math.inf)], dim=0)
+    zero = check_option(padding, "padding", POOL_PADDINGS) == "zero"
+    native = features.device.type == "cpu" and features.dtype in (torch.float32, torch.float64)
+    if check_option(backend, "backend", POOL_BACKENDS) == "numba" and not native:
+        raise ValueError(f"backend='numba' of max_pool needs float32/float64 CPU features, got "
+                         f"{str(features.dtype).removeprefix('torch.')} on {features.device}; cast them "
+                         "(.float()) or use backend='torch' (or 'auto')")
+    if backend != "torch" and native and not bool(torch.isnan(features).any()):  # NaN: torch's max propagates it
+        with_rows = torch.is_grad_enabled() and features.requires_grad
+        return _max_pool_op(features, neighbors.long(), zero, with_rows)[0]
+    fill = 0.0 if zero else -math.inf
+    padded = torch.cat([features, features.new_full((1, features.shape[1]), fill)], dim=0)
     pooled = padded[neighbors].max(dim=1).values
-    return torch.where(torch.isneginf(pooled), torch.zeros_like(pooled), pooled)
+    return pooled if zero else torch.where(torch.isneginf(pooled), torch.zeros_like(pooled), pooled)
 
 
 def nearest_upsample(features: Tensor, indices: Tensor) -> Tensor:

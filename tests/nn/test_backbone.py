@@ -459,6 +459,46 @@ def test_max_pool_zero_padding():
         max_pool(f, nb, "neg_inf")
 
 
+@pytest.mark.parametrize("padding", ["ignore", "zero"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_max_pool_numba_equals_torch(padding, dtype):
+    """The numba backend: the torch path's values exactly, and its gradient where the maxima are unique."""
+    g = torch.Generator().manual_seed(0)
+    f = torch.randn(300, 12, dtype=dtype, generator=g)
+    f[7] = -torch.inf  # a valid -inf row pools like the padding
+    nb = torch.randint(0, 301, (120, 9), generator=g)  # 300: padding
+    nb[0] = 300  # no valid neighbour
+    nb[1, :4] = 7
+    f_numba, f_torch = f.clone().requires_grad_(), f.clone().requires_grad_()
+    out = max_pool(f_numba, nb, padding, backend="numba")
+    ref = max_pool(f_torch, nb, padding, backend="torch")
+    assert out.dtype == dtype and torch.equal(out, ref)
+    weights = torch.randn(out.shape, dtype=dtype, generator=g)
+    (out * weights).sum().backward()
+    (ref * weights).sum().backward()
+    torch.testing.assert_close(f_numba.grad, f_torch.grad, rtol=0, atol=0)
+    with torch.no_grad():  # no gradient wanted: the same values without the rows pass
+        assert torch.equal(max_pool(f, nb, padding), ref)
+
+
+def test_max_pool_numba_ties_and_nan():
+    f = torch.tensor([[2.0], [2.0], [1.0]], requires_grad=True)
+    max_pool(f, torch.tensor([[1, 0, 2]]), backend="numba").sum().backward()
+    assert f.grad.flatten().tolist() == [0.0, 1.0, 0.0]  # a tie: the first in neighbour order
+    nan = torch.tensor([[1.0, float("nan")], [3.0, 0.0]])
+    out = max_pool(nan, torch.tensor([[0, 1], [1, 2]]))  # NaN features take the torch path, which propagates it
+    assert torch.isnan(out[0, 1]) and out[0, 0] == 3.0 and out[1].tolist() == [3.0, 0.0]
+
+
+def test_max_pool_backend_errors():
+    f, nb = torch.ones(3, 2), torch.tensor([[0, 1]])
+    with pytest.raises(ValueError, match="backend must be one of"):
+        max_pool(f, nb, backend="cuda")
+    with pytest.raises(ValueError, match="backend='numba' of max_pool needs float32/float64 CPU features"):
+        max_pool(f.half(), nb, backend="numba")
+    assert max_pool(f.half(), nb).dtype == torch.float16  # "auto": the torch path
+
+
 def test_unary_block_bias_option():
     assert UnaryBlock(4, 8, 2).linear.bias is None
     assert UnaryBlock(4, 8, 2, bias=True).linear.bias is not None
