@@ -275,7 +275,23 @@ print(json.dumps(dict(first=first, warm=warm, warm_up=warm_up, peak_mb=status("V
     scipy_code = ("import time, numpy, torch\nt0 = time.perf_counter()\nimport scipy.linalg\n"
                   "print(time.perf_counter() - t0)")
     out = subprocess.run([sys.executable, "-c", scipy_code], capture_output=True, text=True, check=True, cwd=cwd)
-    return {**result, "scipy_linalg": float(out.stdout.strip().splitlines()[-1])}
+    return {**result, "scipy_linalg": float(out.stdout.strip().splitlines()[-1]), "numba_setup": _numba_setup()}
+
+
+def _numba_setup() -> float:
+    """Seconds of the first call, in a fresh process (after numpy and torch), of a one-line numba kernel loaded
+    from its disk cache: numba's one-time set-up of its CPU target, which any package of cached kernels pays."""
+    import tempfile
+
+    kernel = "import numba\n\n@numba.njit(cache=True)\ndef one(x):\n    return x + 1\n"
+    call = ("import sys, time, numpy, torch\nsys.path.insert(0, '.')\nimport tiny\nt0 = time.perf_counter()\n"
+            "tiny.one(1)\nprint(time.perf_counter() - t0)")
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / "tiny.py").write_text(kernel)
+        for _ in range(2):  # the first run compiles and fills the cache; the second loads it
+            out = subprocess.run([sys.executable, "-c", call], capture_output=True, text=True, check=True, cwd=tmp,
+                                 env={**os.environ, "NUMBA_CACHE_DIR": str(Path(tmp) / "cache")})
+    return float(out.stdout.strip().splitlines()[-1])
 
 
 def _warmed_up_process(weights: str) -> dict | None:
@@ -346,9 +362,10 @@ def profile(weights: str, repeats: int, baseline: str | None) -> str:
                "(a stage whose function did not exist there counts in \"other\")" if before else "")
             + ":\n\n" + markdown_table(header, rows)
             + f"\n\nIn a fresh process (one thread): first call {fresh['first']:.2f} s, warm call "
-            f"{fresh['warm']:.2f} s (the first call loads the numba kernels from their disk cache; numba's one-time "
-            f"set-up imports scipy.linalg, which alone takes {fresh['scipy_linalg']:.2f} s in a fresh process); "
-            "peak resident "
+            f"{fresh['warm']:.2f} s. The first call loads the numba kernels from their disk cache, and the first of "
+            f"them sets numba's CPU target up: {fresh['numba_setup']:.2f} s for a one-line cached kernel in a fresh "
+            "process, outside pcreg, the floor of any package of cached numba kernels (of it, importing "
+            f"scipy.linalg for numba's BLAS check: {fresh['scipy_linalg']:.2f} s alone). Peak resident "
             f"memory during the two calls {fresh['peak_mb']:.0f} MB, of which {fresh['before_mb']:.0f} MB before "
             f"them (interpreter, torch, the weights).")
     warmed = after.get("warmed_up")

@@ -20,7 +20,8 @@ def test_profile_quick_lists_every_stage():
         sys.path.remove(str(ROOT / "benchmarks"))
     for stage in (*PROFILE_STAGES, "other", "total"):
         assert f"| {stage} |" in out.stdout
-    assert "first call" in out.stdout and "peak resident memory" in out.stdout
+    assert "first call" in out.stdout and "Peak resident memory" in out.stdout
+    assert "sets numba's CPU target up" in out.stdout  # the set-up no package of cached kernels avoids
     assert "After `reg.warm_up()` (which took" in out.stdout
 
 
