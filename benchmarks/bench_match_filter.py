@@ -63,9 +63,8 @@ def fpfh_of(points: np.ndarray, voxel: float):
     """Downsampled points, normals and FPFH exactly as ``FPFHRansacRegistrator``'s defaults compute them."""
     from pcreg.registration.classical import FPFHRansacRegistrator
 
-    timings = dict.fromkeys(("downsample", "normals", "features"), 0.0)
-    pts, _, normals, features = FPFHRansacRegistrator()._describe(points, voxel, "points", timings)
-    return pts, normals, features
+    d = FPFHRansacRegistrator().describe(points, voxel)
+    return d.points, d.normals, d.features
 
 
 def prepare(pair, voxel):

@@ -7,7 +7,7 @@ MT-PCR) loads lazily: it imports torch.
 from typing import TYPE_CHECKING
 
 from .base import BaseRegistrator, RegistrationResult, as_points, load
-from .classical import FPFHRansacRegistrator, ICPRegistrator
+from .classical import FPFHDescription, FPFHRansacRegistrator, ICPRegistrator
 from .evaluation import EVALUATION_CONVENTIONS, EvaluationConvention, EvaluationReport, evaluate
 from .pipeline import RegistrationPipeline
 from .voting import VotingRegistrator
@@ -21,6 +21,7 @@ __all__ = [
     "RegistrationPipeline",
     "VotingRegistrator",
     "FPFHRansacRegistrator",
+    "FPFHDescription",
     "ICPRegistrator",
     "MTPCRRegistrator",
     "EvaluationReport",

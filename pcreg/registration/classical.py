@@ -16,6 +16,7 @@ import math
 import os
 import time
 import warnings
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -24,7 +25,7 @@ from ..exceptions import ConvergenceWarning
 from ..validation import check_bool, check_option, check_random_state, check_scalar
 from .base import AUTO, BaseRegistrator, RegistrationResult, check_voxel_size, resolve_voxel_size
 
-__all__ = ["FPFHRansacRegistrator", "ICPRegistrator", "downsample"]
+__all__ = ["FPFHDescription", "FPFHRansacRegistrator", "ICPRegistrator", "downsample"]
 
 logger = logging.getLogger(__name__)
 
@@ -162,6 +163,27 @@ class _Recorder(warnings.catch_warnings):
                 self.messages.append(str(w.message))
             else:
                 warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+
+
+@dataclass(frozen=True)
+class FPFHDescription:
+    """One cloud as :class:`FPFHRansacRegistrator` matches it (:meth:`FPFHRansacRegistrator.describe`).
+
+    Attributes:
+        points: (M, 3) float64 the voxel barycentres of the cloud at ``voxel_size``.
+        indices: (M,) int64 the row of the input cloud that represents each voxel (its first point, as
+            :func:`pcreg.ops.downsample` gives it; the correspondences of :meth:`FPFHRansacRegistrator.register`
+            index the input clouds through it).
+        normals: (M, 3) float64 unit radius normals.
+        features: (M, 33) float64 FPFH descriptors.
+        voxel_size: the voxel used (the estimate, for ``"auto"``).
+    """
+
+    points: np.ndarray
+    indices: np.ndarray
+    normals: np.ndarray
+    features: np.ndarray
+    voxel_size: float
 
 
 class FPFHRansacRegistrator(BaseRegistrator):
@@ -330,6 +352,40 @@ class FPFHRansacRegistrator(BaseRegistrator):
         return float(value) if value is not None else FPFH_RANSAC_DEFAULTS[name] * voxel
 
     # -- registration ------------------------------------------------------------------------------------
+
+    def describe(self, cloud: Any, voxel_size: float | None = None) -> FPFHDescription:
+        """The front end of :meth:`register` on one cloud: downsampled points, radius normals and FPFH.
+
+        Exactly what :meth:`register` matches (this registrator's radii and neighbour limits), for the
+        studies of a descriptor or a matcher on the same inputs.
+
+        Args:
+            cloud: (N, 3) points (any input :func:`pcreg.registration.as_points` accepts).
+            voxel_size: the voxel (> 0, or ``"auto"``: estimated from ``cloud``); None: this registrator's
+                ``voxel_size``.
+
+        Returns:
+            :class:`FPFHDescription`.
+
+        Raises:
+            ValueError: a bad cloud or voxel, or fewer than 3 points left after downsampling.
+
+        Examples:
+            >>> import numpy as np
+            >>> from pcreg.registration import FPFHRansacRegistrator
+            >>> cloud = np.random.default_rng(0).uniform(0, 1, (2000, 3)) * [4, 4, 0.2]
+            >>> d = FPFHRansacRegistrator().describe(cloud, voxel_size=0.2)
+            >>> d.points.shape[1], d.normals.shape[1], d.features.shape[1], len(d.indices) == len(d.points)
+            (3, 3, 33, True)
+        """
+        from .base import as_points
+
+        self._validate_params()
+        points = as_points(cloud, "cloud")
+        voxel = self.voxel_size if voxel_size is None else check_voxel_size(voxel_size)
+        voxel = resolve_voxel_size(voxel, points, points)
+        pts, ids, normals, features = self._describe(points, voxel, "cloud", dict.fromkeys(_STAGES, 0.0))
+        return FPFHDescription(points=pts, indices=ids, normals=normals, features=features, voxel_size=voxel)
 
     def _describe(self, cloud: np.ndarray, voxel: float, name: str, timings: dict[str, float]):
         """``cloud`` (N, 3) downsampled at ``voxel``: its points (M, 3), their ids in ``cloud`` (M,), radius

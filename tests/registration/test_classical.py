@@ -380,3 +380,32 @@ def test_benchmark_quick_smoke_run(capsys):
     body = bench.main(["--quick"])
     assert "| pcreg | 6 |" in body and "| Open3D | 6 |" in body and "| icp |" in body
     assert (report.read_text() if report.is_file() else None) == before  # --quick never rewrites the report
+
+
+def test_describe_is_the_front_end_of_register(lidar_pair):
+    """describe: the downsampled points, normals and FPFH that register matches, at a given or automatic voxel."""
+    from pcreg.features import compute_fpfh
+
+    reg = FPFHRansacRegistrator(voxel_size=VOXEL, normal_max_nn=20, feature_max_nn=50)
+    d = reg.describe(lidar_pair.source)
+    points, ids = downsample(lidar_pair.source, VOXEL)
+    assert d.voxel_size == VOXEL and np.array_equal(d.points, points) and np.array_equal(d.indices, ids)
+    cell = np.floor((np.asarray(lidar_pair.source)[d.indices] - np.asarray(lidar_pair.source).min(0)) / VOXEL)
+    assert len(np.unique(cell, axis=0)) == len(d.points)  # one representative input point per voxel
+    assert np.allclose(np.linalg.norm(d.normals, axis=1), 1.0)
+    ref = compute_fpfh(points, radius=5.0 * VOXEL, max_nn=50, normal_radius=2.0 * VOXEL, normal_max_nn=20)
+    assert np.array_equal(d.features, ref)  # the registrator's radii: 2 and 5 voxels
+    coarse = reg.describe(lidar_pair.source, voxel_size=2 * VOXEL)  # the argument wins over the parameter
+    assert coarse.voxel_size == 2 * VOXEL and len(coarse.points) < len(d.points)
+    auto = FPFHRansacRegistrator().describe(lidar_pair.source)  # default "auto": the cloud's own estimate
+    assert auto.voxel_size > 0 and auto.features.shape == (len(auto.points), 33)
+
+
+def test_describe_bad_inputs():
+    reg = FPFHRansacRegistrator(voxel_size=0.5)
+    with pytest.raises(ValueError, match="voxel_size"):
+        reg.describe(np.random.default_rng(0).random((100, 3)), voxel_size=-1.0)
+    with pytest.raises(ValueError, match="cloud"):
+        reg.describe(np.zeros((10, 2)))
+    with pytest.raises(ValueError, match="cloud has only 1 point"):
+        reg.describe(np.random.default_rng(0).random((50, 3)) * 0.01)
