@@ -183,6 +183,7 @@ def many_pairs(num_pairs: int = MANY_PAIRS) -> str:
     torch.set_num_threads(1)
     numba.set_num_threads(1)
     rows = []
+    server = None
     try:
         import warnings
 
@@ -190,6 +191,10 @@ def many_pairs(num_pairs: int = MANY_PAIRS) -> str:
             warnings.simplefilter("ignore")
             for name, reg in methods.items():
                 reg.predict_many(pairs[:1])  # warm-up
+                t0 = time.perf_counter()
+                reg.predict_many(pairs[:2], n_jobs=2)  # the process's first such call starts the forkserver
+                if server is None:
+                    server = time.perf_counter() - t0
                 t0 = time.perf_counter()
                 loop = reg.predict_many(pairs)
                 t1 = time.perf_counter()
@@ -202,7 +207,9 @@ def many_pairs(num_pairs: int = MANY_PAIRS) -> str:
         numba.set_num_threads(threads[1])
     return (f"`predict_many` on {num_pairs} `ScanPairs` views of the bundled LiDAR scan (voxel 0.3 m): a loop on "
             "one thread against `n_jobs=2`, two worker processes of one thread each, their start included "
-            "(`pcreg register --pairs --jobs 2` runs the same code).\n\n"
+            "(`pcreg register --pairs --jobs 2` runs the same code). The first `n_jobs` call of a process also "
+            "starts, once, the forkserver that the workers come from: that call took "
+            f"{server:.1f} s here on 2 pairs (this process has imported torch, which the server then preloads).\n\n"
             + markdown_table(["method", "pairs", "loop, 1 thread (pairs / min)", "n_jobs=2 (pairs / min)",
                               "speed-up", "max difference of the transforms"], rows) + "\n")
 

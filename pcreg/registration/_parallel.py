@@ -3,8 +3,10 @@
 Each worker process receives the Registrator once, runs torch and numba on one thread, and registers the
 pairs it is sent; results come back in input order. Workers come from a ``forkserver`` (``spawn`` where
 there is none): never a fork of the caller, whose numba or OpenMP threads may hold locks; the server imports
-pcreg's registration layer (and torch, when the caller runs it) once, so workers start without importing. A pair's result depends only on the Registrator and the pair (an int ``random_state`` is
-reseeded on every ``register`` call), so it is the same as in a one-at-a-time loop on one thread.
+pcreg's registration layer (and torch, when the caller runs it) and sets numba's CPU target up, once per
+process (:mod:`._forkserver`), so workers start without doing either. A pair's result depends only on
+the Registrator and the pair (an int ``random_state`` is reseeded on every ``register`` call), so it is
+the same as in a one-at-a-time loop on one thread.
 """
 
 from __future__ import annotations
@@ -156,7 +158,8 @@ def _context():
     if "forkserver" not in mp.get_all_start_methods():
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
-    preload = ["numba", "pcreg.registration", "pcreg.ops", "pcreg.features", "pcreg.solvers"]
+    preload = ["numba", "pcreg.registration", "pcreg.registration._forkserver", "pcreg.ops", "pcreg.features",
+               "pcreg.solvers"]
     if "torch" in sys.modules:  # this process runs torch: so will the workers (learned methods)
         preload += ["torch", "pcreg.nn", "pcreg.models"]
     ctx.set_forkserver_preload(preload)  # takes effect when the server first starts

@@ -262,6 +262,20 @@ def test_predict_many_on_two_processes_equals_the_loop(lidar_pair):
     assert numba.get_num_threads() >= 1  # this process's threads are untouched
 
 
+def test_the_workers_forkserver_preload_starts_no_thread():
+    """The forkserver imports ``_forkserver`` before forking every worker: it must leave numba's threading
+    layer unlaunched (a fork after OpenMP threads start can hang) and its CPU target set up."""
+    import subprocess
+    import sys
+
+    probe = ("import numba.core.registry as r, numba.np.ufunc.parallel as p\n"
+             "before = '_toplevel_target_context' in vars(r.cpu_target)\n"
+             "import pcreg.registration._forkserver\n"
+             "print(before, '_toplevel_target_context' in vars(r.cpu_target), p._is_initialized)")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "True", "False"]  # target: not set up, then set up; no threads
+
+
 @pytest.mark.parametrize("n_jobs, match", [(0, "n_jobs must be None, -1"), (-2, "n_jobs must be None, -1"),
                                            (1.5, "n_jobs must be None, -1"), (True, "n_jobs must be None, -1")])
 def test_predict_many_bad_n_jobs(small_pair, n_jobs, match):
