@@ -23,7 +23,7 @@ import numpy as np
 
 from ..exceptions import ConvergenceWarning
 from ..validation import check_bool, check_option, check_random_state, check_scalar
-from .base import AUTO, BaseRegistrator, RegistrationResult, check_voxel_size, resolve_voxel_size
+from .base import AUTO, BaseRegistrator, RegistrationResult, as_points, check_voxel_size, resolve_voxel_size
 
 __all__ = ["FPFHDescription", "FPFHRansacRegistrator", "ICPRegistrator", "downsample"]
 
@@ -378,8 +378,6 @@ class FPFHRansacRegistrator(BaseRegistrator):
             >>> d.points.shape[1], d.normals.shape[1], d.features.shape[1], len(d.indices) == len(d.points)
             (3, 3, 33, True)
         """
-        from .base import as_points
-
         self._validate_params()
         points = as_points(cloud, "cloud")
         voxel = self.voxel_size if voxel_size is None else check_voxel_size(voxel_size)

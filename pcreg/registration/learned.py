@@ -479,7 +479,7 @@ class MTPCRRegistrator(BaseRegistrator):
 
         Those costs: numba's set-up of its CPU target (its registries, which import ``scipy.linalg`` for a BLAS
         check), loading the cached numba kernels a registration uses, and torch's first-call costs; about
-        0.7 s on the benchmark machine (``docs/benchmarks/inference.md``). A process that loads the model
+        0.7 s on the benchmark machine (``docs/benchmarks/inference-profile.md``). A process that loads the model
         and then answers requests calls it after loading, so that the first request takes about what the
         others do; a script that registers once gains nothing (the same costs, paid earlier). It changes no
         result and no parameter.

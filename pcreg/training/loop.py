@@ -261,8 +261,6 @@ class Trainer:
         num_threads: int | None = _DEFAULT_THREADS,
         balance_ranks: bool = True,
     ) -> None:
-        from ..validation import check_scalar
-
         self.model = model
         self.config = model.config
         self.recipe = as_recipe(recipe)
